@@ -1,0 +1,39 @@
+"""The ``ldp-data`` command line: a thin layer over the library.
+
+Each command module defines ``register(app, ingest_app)``, adding its commands; a command parses
+options, calls one library function and lets :func:`run` turn an :class:`LdpError` into a one-line
+message and exit code 1.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import typer
+
+from ldp_data.cli._common import run
+
+app = typer.Typer(
+    name="ldp-data",
+    help="Data toolkit and training recipes for Latent Diffusion Planning.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+ingest_app = typer.Typer(help="Bring episodes from a source format into a store.", no_args_is_help=True)
+app.add_typer(ingest_app, name="ingest")
+
+# One module per group of commands; each adds its commands with register(app, ingest_app).
+COMMAND_MODULES = [
+    "ldp_data.cli.store_cmds",
+]
+
+for _name in COMMAND_MODULES:
+    importlib.import_module(_name).register(app, ingest_app)
+
+
+def main() -> None:
+    run(app)
+
+
+__all__ = ["app", "main"]

@@ -1,0 +1,109 @@
+"""Pydantic models of the store's metadata: the contract behind ``schemas/`` and
+``docs/store-format.md``.
+
+* :class:`StoreInfo` — the root group's ``ldp_data`` attribute (format version, stream specs,
+  commit counters).
+* :class:`StreamSpec` — one per concatenated stream under ``data/``.
+* :class:`EpisodeRecord` — one row of the episode table (``meta/episodes/*`` columns).
+* :class:`ProvenanceRecord` — one entry of ``meta/provenance``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+SCHEMA_VERSION = 1
+"""The store format version this code writes and reads."""
+
+
+class StreamSpec(BaseModel):
+    """A concatenated per-step stream ``data/<name>`` with shape ``(total_steps, *shape)``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    dtype: str = Field(description="numpy dtype string, e.g. 'uint8', 'float32'")
+    shape: list[int] = Field(description="per-step shape, e.g. [64, 64, 3] or [7]")
+    kind: Literal["image", "lowdim", "action", "mask", "scalar", "latent"] = "lowdim"
+    names: list[str] | None = Field(default=None, description="element names along the last axis")
+    units: str | None = None
+    rate_hz: float | None = None
+    source: str | None = Field(default=None, description="where the first episode's stream came from")
+    resize: str | None = Field(default=None, description="resize filter applied on ingest, if any")
+    codec: str = Field(description="compression codec, e.g. 'zstd:3' or 'blosc-lz4:5'")
+    frames_per_chunk: int = Field(default=1, description="steps per inner chunk")
+    steps_per_shard: int | None = Field(default=None, description="steps per shard file (images)")
+    derived_from: dict[str, Any] | None = Field(
+        default=None, description="for derived streams: the producer, e.g. {'vae_checkpoint': sha}"
+    )
+
+
+class CommitState(BaseModel):
+    """What has been committed: readers ignore rows past these counts."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    n_episodes: int = 0
+    n_steps: int = 0
+    revision: int = 0
+
+
+class StoreInfo(BaseModel):
+    """Root attribute ``ldp_data`` of the store's zarr group."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    format: Literal["ldp-data-store"] = "ldp-data-store"
+    schema_version: int = SCHEMA_VERSION
+    created: str
+    tool_version: str
+    streams: dict[str, StreamSpec] = Field(default_factory=dict)
+    commit: CommitState = Field(default_factory=CommitState)
+    image_codec: str = "zstd:3"
+    frames_per_chunk: int = 1
+    steps_per_shard: int = 256
+
+
+class EpisodeRecord(BaseModel):
+    """One episode-table row."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    id: int = Field(description="row number; stable, never reused")
+    start: int = Field(description="first global step of the episode in every stream")
+    length: int
+    source_kind: str
+    source_uri: str
+    source_key: str
+    content_hash: str
+    task: str = ""
+    optimal: bool | None = Field(description="true / false / null (unknown)")
+    has_actions: bool = Field(description="effective: some action rows valid and not stripped")
+    actions_stripped: bool = Field(default=False, description="actions hidden by `label --strip-actions`")
+    success: bool | None = None
+    quality: str | None = None
+    tags: list[str] = Field(default_factory=list)
+    splits: dict[str, str] = Field(default_factory=dict, description="split name -> part, e.g. {'default': 'train'}")
+    streams: list[str] = Field(default_factory=list, description="streams this episode has")
+    terminal_obs: bool = Field(default=False, description="last row is a final observation, no action")
+    ingest: int = Field(default=-1, description="index of the provenance record that added it")
+
+    @property
+    def stop(self) -> int:
+        return self.start + self.length
+
+
+class ProvenanceRecord(BaseModel):
+    """One command that changed the store."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    index: int
+    command: str
+    args: dict[str, Any] = Field(default_factory=dict)
+    tool_version: str
+    started: str
+    finished: str | None = None
+    status: Literal["running", "ok", "failed"] = "running"
+    summary: dict[str, Any] = Field(default_factory=dict)

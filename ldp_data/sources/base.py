@@ -1,0 +1,168 @@
+"""The one interface every source format implements, and the shared ingest driver.
+
+A source is opened on one file (or directory), checks it whole with :meth:`validate` — cheap
+metadata and small-array checks that catch bad input before anything is written — and then
+yields :class:`~ldp_data.episode.Episode` objects one at a time, so memory is bounded by one
+episode, never by the dataset.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from ldp_data.episode import Episode
+from ldp_data.errors import ConfigError
+from ldp_data.store import Store
+
+RESIZE_FILTER = "area (PIL BOX) when shrinking, bicubic when enlarging"
+
+
+class EpisodeSource(ABC):
+    """A file (or directory) of episodes in one format."""
+
+    kind: str = "source"
+
+    def __enter__(self) -> EpisodeSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @abstractmethod
+    def episode_keys(self) -> list[str]:
+        """Keys of the episodes inside, in the order they will be yielded."""
+
+    @abstractmethod
+    def validate(self) -> None:
+        """Check the whole source; raise a :class:`~ldp_data.errors.SourceError` on bad input."""
+
+    @abstractmethod
+    def iter_episodes(self) -> Iterator[Episode]:
+        """Yield one episode at a time."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release file handles; safe to call twice."""
+
+
+def resize_images(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
+    """Resize ``(T, H, W, C)`` uint8 frames to ``size = (H', W')`` with :data:`RESIZE_FILTER`."""
+    if size is None or tuple(frames.shape[1:3]) == tuple(size):
+        return frames
+    h, w = size
+    shrink = h <= frames.shape[1] and w <= frames.shape[2]
+    resample = Image.Resampling.BOX if shrink else Image.Resampling.BICUBIC
+    out = np.empty((frames.shape[0], h, w, frames.shape[3]), dtype=np.uint8)
+    for t in range(frames.shape[0]):
+        f = frames[t]
+        img = Image.fromarray(f[..., 0] if f.shape[-1] == 1 else f)
+        r = np.asarray(img.resize((w, h), resample=resample))
+        out[t] = r[..., None] if r.ndim == 2 else r
+    return out
+
+
+def resize_filter_name(native: Sequence[int], size: Sequence[int]) -> str:
+    """The filter :func:`resize_images` uses between two sizes: ``'area'`` or ``'bicubic'``."""
+    return "area" if size[0] <= native[0] and size[1] <= native[1] else "bicubic"
+
+
+def parse_image_size(text: str | None) -> tuple[int, int] | None:
+    """``'64'`` → (64, 64); ``'64x96'`` → (64, 96) as H×W; ``None``/``'native'`` → None."""
+    if text is None or text in ("", "native", "none"):
+        return None
+    try:
+        if "x" in text:
+            h, w = (int(v) for v in text.lower().split("x"))
+        else:
+            h = w = int(text)
+    except ValueError:
+        raise ConfigError(f"--image-size: expected N or HxW, got '{text}'") from None
+    if h <= 0 or w <= 0:
+        raise ConfigError(f"--image-size: sizes must be positive, got '{text}'")
+    return (h, w)
+
+
+@dataclass
+class IngestSummary:
+    """Counts in = counts out: every source episode is added, a duplicate, or reported."""
+
+    files: int = 0
+    episodes_seen: int = 0
+    added: list[int] = field(default_factory=list)
+    duplicates: list[dict[str, Any]] = field(default_factory=list)
+    steps_added: int = 0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "files": self.files,
+            "episodes_seen": self.episodes_seen,
+            "added": len(self.added),
+            "duplicates": len(self.duplicates),
+            "steps_added": self.steps_added,
+            "added_ids": self.added,
+            "duplicate_of": self.duplicates,
+        }
+
+
+def ingest_sources(
+    store: Store,
+    sources: Sequence[Callable[[], EpisodeSource]],
+    *,
+    command: str,
+    args: dict[str, Any],
+    on_episode: Callable[[Episode], None] | None = None,
+    on_total: Callable[[int], None] | None = None,
+) -> IngestSummary:
+    """Validate every source, then append their episodes; on any error undo the whole command.
+
+    ``sources`` are factories so each file is opened only while it is read. If the process is
+    killed instead, every whole episode appended so far stays committed and a rerun skips them
+    as duplicates.
+    """
+    summary = IngestSummary()
+    opened: list[EpisodeSource] = []
+    try:
+        total = 0
+        for make in sources:  # validation pass: nothing is written until every file checks out
+            with make() as src:
+                src.validate()
+                total += len(src.episode_keys())
+        if on_total:
+            on_total(total)
+        before = store.snapshot()
+        with store.operation(command, args) as op:
+            try:
+                for make in sources:
+                    with make() as src:
+                        opened.append(src)
+                        summary.files += 1
+                        for ep in src.iter_episodes():
+                            summary.episodes_seen += 1
+                            res = store.append_episode(ep)
+                            if res.duplicate:
+                                summary.duplicates.append(
+                                    {"source": f"{ep.source_uri}:{ep.source_key}", "existing_id": res.duplicate_of}
+                                )
+                            else:
+                                assert res.id is not None
+                                summary.added.append(res.id)
+                                summary.steps_added += ep.length
+                            if on_episode:
+                                on_episode(ep)
+            except BaseException:
+                store.rollback(before)
+                raise
+            op.summary.update({k: v for k, v in summary.as_dict().items() if not k.endswith("_ids")})
+    finally:
+        for src in opened:
+            src.close()
+    return summary
+
+
+def iter_factories(paths: Iterable[str], factory: Callable[[str], EpisodeSource]) -> list[Callable[[], EpisodeSource]]:
+    return [lambda p=p: factory(p) for p in paths]

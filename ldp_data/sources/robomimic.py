@@ -1,0 +1,324 @@
+"""robomimic HDF5 (``data/demo_*`` with ``obs/``, ``next_obs/``, actions, ``mask/``).
+
+Facts this reader relies on (``shared/reference/formats.md`` §1): demos are named ``demo_<k>``,
+0-based in released files, 1-based in raw robosuite collections, possibly with gaps — they are
+read in numeric order and the original key is kept. ``mask/<key>`` lists demo names as byte
+strings; every key becomes a tag, and the multi-human ``better`` / ``okay`` / ``worse`` keys set
+the quality label (``*_operator_<k>`` keys set the operator). ``next_obs[-1]`` is the observation
+after the last action: it is appended as a final row with no action (``terminal_obs``).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import h5py
+import numpy as np
+
+from ldp_data.episode import Episode, StreamInfo
+from ldp_data.errors import ConfigError, SourceError, SourceFieldError
+from ldp_data.sources.base import EpisodeSource, resize_filter_name, resize_images
+
+Optimality = Literal["optimal", "suboptimal", "unknown", "from-success"]
+QUALITY_KEYS = ("better", "okay", "worse")
+_DEMO_RE = re.compile(r"^demo_(\d+)$")
+_OPERATOR_RE = re.compile(r"^(better|okay|worse)_operator_(\d+)$")
+
+
+@dataclass
+class RobomimicOptions:
+    obs_keys: Sequence[str] | None = None  # None: every key under obs/
+    image_size: tuple[int, int] | None = None  # (H, W); None keeps the stored size
+    flip_images: bool = False  # flip vertically (for files whose renders are upside down)
+    optimality: Optimality = "optimal"
+    success_from: Literal["auto", "attr", "rewards", "dones", "none"] = "auto"
+    no_actions: bool = False  # keep actions but flag the episodes action-free (reversible)
+    final_obs: bool = True  # append next_obs[-1] as a terminal row
+    task: str | None = None  # default: env_args.env_name
+    source_kind: str = "robomimic"
+    extra_tags: Sequence[str] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        if self.optimality not in ("optimal", "suboptimal", "unknown", "from-success"):
+            raise ConfigError(
+                f"optimality must be optimal, suboptimal, unknown or from-success, got '{self.optimality}'"
+            )
+        if self.success_from not in ("auto", "attr", "rewards", "dones", "none"):
+            raise ConfigError(f"success_from must be auto, attr, rewards, dones or none, got '{self.success_from}'")
+
+
+def demo_keys_sorted(names: Sequence[str]) -> list[str]:
+    """``demo_*`` names in numeric order (``demo_2`` before ``demo_10``)."""
+    demos = [(int(m.group(1)), n) for n in names if (m := _DEMO_RE.match(n))]
+    return [n for _, n in sorted(demos)]
+
+
+def _attr_json(value: Any) -> Any:
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", errors="replace")
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, str):
+        try:
+            return json.loads(value)
+        except ValueError:
+            return value
+    return value
+
+
+class RobomimicSource(EpisodeSource):
+    kind = "robomimic"
+
+    def __init__(self, path: str | Path, options: RobomimicOptions | None = None) -> None:
+        self.path = str(path)
+        self.opts = options or RobomimicOptions()
+        p = Path(self.path)
+        if not p.exists():
+            raise SourceError(self.path, "no such file")
+        if p.stat().st_size == 0:
+            raise SourceError(self.path, "empty file (0 bytes), not a robomimic HDF5")
+        if not h5py.is_hdf5(self.path):
+            raise SourceError(self.path, "not an HDF5 file")
+        try:
+            self._f = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise SourceError(self.path, f"HDF5 file cannot be opened (truncated or corrupt?): {exc}") from None
+        try:
+            if "data" not in self._f or not isinstance(self._f["data"], h5py.Group):
+                raise SourceError(self.path, "no 'data' group: not a robomimic file")
+            self._data = self._f["data"]
+            self._demos = demo_keys_sorted(list(self._data.keys()))
+            self._env_args = _attr_json(self._data.attrs.get("env_args")) if "env_args" in self._data.attrs else None
+            self._file_attrs = {k: _attr_json(v) for k, v in self._data.attrs.items()}
+            self._masks = self._read_masks()
+        except SourceError:
+            self._f.close()
+            raise
+        except (OSError, KeyError, RuntimeError) as exc:
+            self._f.close()
+            raise SourceError(self.path, f"HDF5 structure cannot be read (truncated or corrupt?): {exc}") from None
+
+    def close(self) -> None:
+        f = getattr(self, "_f", None)
+        if f is not None and f.id.valid:
+            f.close()
+
+    # -- metadata ----------------------------------------------------------------------
+    def _read_masks(self) -> dict[str, list[str]]:
+        masks: dict[str, list[str]] = {}
+        if "mask" not in self._f:
+            return masks
+        for key, ds in self._f["mask"].items():
+            if not isinstance(ds, h5py.Dataset):
+                continue
+            try:
+                masks[key] = [v.decode("utf-8") if isinstance(v, bytes) else str(v) for v in ds[()]]
+            except (OSError, ValueError) as exc:
+                raise SourceFieldError(self.path, "mask", f"mask/{key}", f"cannot be read: {exc}") from None
+        return masks
+
+    def episode_keys(self) -> list[str]:
+        return list(self._demos)
+
+    @property
+    def env_args(self) -> Any:
+        return self._env_args
+
+    def _obs_keys_for(self, demo: str, g: h5py.Group) -> list[str]:
+        if "obs" not in g:
+            if self.opts.obs_keys:
+                raise SourceFieldError(self.path, demo, "obs", "missing (this file has no observations; "
+                                       "render them from states with 'ldp-data ingest render')")
+            return []
+        present = list(g["obs"].keys())
+        return list(self.opts.obs_keys) if self.opts.obs_keys else present
+
+    def validate(self) -> None:
+        if not self._demos:
+            raise SourceError(self.path, "no data/demo_* groups (empty robomimic file)")
+        first_keys: list[str] | None = None
+        first_demo = ""
+        for demo in self._demos:
+            try:
+                self._validate_demo(demo)
+                keys = self._obs_keys_for(demo, self._data[demo])
+            except SourceError:
+                raise
+            except (OSError, KeyError, RuntimeError) as exc:
+                raise SourceFieldError(self.path, demo, "data", f"cannot be read (truncated or corrupt?): {exc}") from None
+            if first_keys is None:
+                first_keys, first_demo = keys, demo
+            elif not self.opts.obs_keys:
+                missing = sorted(set(first_keys) - set(keys))
+                if missing:
+                    raise SourceFieldError(self.path, demo, f"obs/{missing[0]}", f"missing (present in {first_demo})")
+
+    def _validate_demo(self, demo: str) -> None:
+        g = self._data[demo]
+        if not isinstance(g, h5py.Group):
+            raise SourceFieldError(self.path, demo, demo, "is not a group")
+        n = None
+        if "actions" in g:
+            a = g["actions"]
+            if a.ndim != 2:
+                raise SourceFieldError(self.path, demo, "actions", f"expected (N, A), got shape {a.shape}")
+            n = a.shape[0]
+            if not np.issubdtype(a.dtype, np.number):
+                raise SourceFieldError(self.path, demo, "actions", f"expected numbers, got {a.dtype}")
+            vals = a[()]
+            bad = ~np.isfinite(vals).all(axis=1)
+            if bad.any():
+                t = int(np.flatnonzero(bad)[0])
+                raise SourceFieldError(self.path, demo, "actions", f"NaN/inf at step {t} ({int(bad.sum())} steps)")
+        for key in self._obs_keys_for(demo, g):
+            if key not in g["obs"]:
+                raise SourceFieldError(self.path, demo, f"obs/{key}", "missing")
+            ds = g["obs"][key]
+            if n is None:
+                n = ds.shape[0]
+            if ds.shape[0] != n:
+                raise SourceFieldError(self.path, demo, f"obs/{key}",
+                                       f"has {ds.shape[0]} steps but actions has {n}")
+            if key.endswith("_image"):
+                if ds.dtype != np.uint8:
+                    raise SourceFieldError(self.path, demo, f"obs/{key}", f"images must be uint8, got {ds.dtype}")
+                if ds.ndim != 4 or ds.shape[-1] not in (1, 3, 4):
+                    raise SourceFieldError(self.path, demo, f"obs/{key}", f"images must be (N, H, W, C), got {ds.shape}")
+            elif key.endswith("_depth"):
+                pass
+            elif not np.issubdtype(ds.dtype, np.number):
+                raise SourceFieldError(self.path, demo, f"obs/{key}", f"expected numbers, got {ds.dtype}")
+            if self.opts.final_obs and "next_obs" in g and key in g["next_obs"]:
+                nxt = g["next_obs"][key]
+                if nxt.shape != ds.shape:
+                    raise SourceFieldError(self.path, demo, f"next_obs/{key}",
+                                           f"shape {nxt.shape} differs from obs/{key} {ds.shape}")
+        for name in ("rewards", "dones", "states"):
+            if name in g and n is not None and g[name].shape[0] != n:
+                raise SourceFieldError(self.path, demo, name, f"has {g[name].shape[0]} steps but actions has {n}")
+        if n is None:
+            raise SourceFieldError(self.path, demo, "actions", "missing, and no obs to take the length from")
+        if n == 0:
+            raise SourceFieldError(self.path, demo, "actions", "zero steps")
+        if self.opts.optimality == "from-success" and self._success(demo, g) is None:
+            raise SourceFieldError(self.path, demo, "success",
+                                   "--optimality from-success, but the file records no success for this demo "
+                                   "(no 'success' attribute; try --success-from rewards)")
+
+    # -- reading -----------------------------------------------------------------------
+    def _success(self, demo: str, g: h5py.Group) -> bool | None:
+        how = self.opts.success_from
+        if how in ("auto", "attr") and "success" in g.attrs:
+            return bool(np.asarray(g.attrs["success"]).item())
+        if how == "rewards" and "rewards" in g:
+            return bool(np.asarray(g["rewards"][()]).max() >= 1.0)
+        if how == "dones" and "dones" in g:
+            return bool(np.asarray(g["dones"][()])[-1])
+        return None
+
+    def _tags_for(self, demo: str) -> tuple[list[str], str | None, str | None]:
+        tags = [k for k, members in self._masks.items() if demo in members]
+        quality = next((q for q in QUALITY_KEYS if q in tags), None)
+        operator = None
+        for t in tags:
+            if m := _OPERATOR_RE.match(t):
+                operator = f"{m.group(1)}_{m.group(2)}"
+        return tags, quality, operator
+
+    def iter_episodes(self) -> Iterator[Episode]:
+        for demo in self._demos:
+            try:
+                yield self._read_demo(demo)
+            except SourceError:
+                raise
+            except (OSError, KeyError, RuntimeError) as exc:
+                raise SourceFieldError(self.path, demo, "data", f"cannot be read (truncated or corrupt?): {exc}") from None
+
+    def _read_demo(self, demo: str) -> Episode:
+        g = self._data[demo]
+        opts = self.opts
+        keys = self._obs_keys_for(demo, g)
+        final = opts.final_obs and "next_obs" in g and all(k in g["next_obs"] for k in keys) and bool(keys)
+        streams: dict[str, np.ndarray] = {}
+        info: dict[str, StreamInfo] = {}
+        for key in keys:
+            arr = g["obs"][key][()]
+            if final:
+                arr = np.concatenate([arr, g["next_obs"][key][-1:]], axis=0)
+            if key.endswith("_image"):
+                if opts.flip_images:
+                    arr = arr[:, ::-1]
+                native = arr.shape[1:3]
+                arr = resize_images(np.ascontiguousarray(arr), opts.image_size)
+                resize = None
+                if opts.image_size and tuple(native) != tuple(opts.image_size):
+                    resize = f"{resize_filter_name(native, opts.image_size)} {native[0]}x{native[1]}->{arr.shape[1]}x{arr.shape[2]}"
+                info[f"obs/{key}"] = StreamInfo(source=f"obs/{key}", resize=resize,
+                                                extra={"flipped": opts.flip_images})
+            else:
+                if arr.ndim == 1:
+                    arr = arr[:, None]
+                arr = arr.astype(np.float32) if arr.dtype == np.float64 and not key.endswith("state") else arr
+                info[f"obs/{key}"] = StreamInfo(source=f"obs/{key}")
+            streams[f"obs/{key}"] = arr
+        n = int(g["actions"].shape[0]) if "actions" in g else int(next(iter(streams.values())).shape[0])
+        pad = 1 if final else 0
+        if "actions" in g:
+            a = g["actions"][()].astype(np.float32)
+            if pad:
+                a = np.concatenate([a, np.full((1, a.shape[1]), np.nan, np.float32)])
+            streams["action"] = a
+            info["action"] = StreamInfo(source="actions")
+        for src, dst, dtype, fill in (("rewards", "reward", np.float32, np.nan), ("dones", "done", np.bool_, True)):
+            if src in g:
+                v = g[src][()].astype(dtype).reshape(n)
+                if pad:
+                    v = np.concatenate([v, np.array([fill], dtype=dtype)])
+                streams[dst] = v
+        if "states" in g:
+            s = g["states"][()].astype(np.float64)
+            if s.ndim == 1:
+                s = s[:, None]
+            if pad:
+                s = np.concatenate([s, np.full((1, s.shape[1]), np.nan)])
+            streams["state"] = s
+            info["state"] = StreamInfo(source="states", units="mujoco flattened state")
+
+        success = self._success(demo, g)
+        if opts.optimality == "optimal":
+            optimal: bool | None = True
+        elif opts.optimality == "suboptimal":
+            optimal = False
+        elif opts.optimality == "unknown":
+            optimal = None
+        else:
+            optimal = success
+        tags, quality, operator = self._tags_for(demo)
+        attrs: dict[str, Any] = {k: _attr_json(v) for k, v in g.attrs.items()}
+        attrs["file"] = self._file_attrs
+        if operator:
+            attrs["operator"] = operator
+        env_name = self._env_args.get("env_name", "") if isinstance(self._env_args, dict) else ""
+        task = opts.task or env_name or str(self._file_attrs.get("env", ""))
+        return Episode(
+            streams=streams,
+            source_kind=opts.source_kind,
+            source_uri=self.path,
+            source_key=f"data/{demo}",
+            task=task or "",
+            optimal=optimal,
+            success=success,
+            quality=quality,
+            tags=sorted(set(tags) | set(opts.extra_tags)),
+            attrs=attrs,
+            stream_info=info,
+            terminal_obs=bool(final),
+            actions_hidden=opts.no_actions,
+        )

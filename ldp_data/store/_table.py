@@ -1,0 +1,179 @@
+"""The episode table: one zarr array per column under ``meta/episodes/``.
+
+Rows past the committed episode count are invisible (an interrupted append may leave them);
+the next writer overwrites them. Columns are loaded whole on open — one row per episode is
+small even for 10^5 episodes.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import zarr
+
+from ldp_data.models import EpisodeRecord
+
+ROW_CHUNK = 1024
+
+# column -> (numpy dtype or "str", fill)
+COLUMNS: dict[str, tuple[Any, Any]] = {
+    "start": (np.int64, 0),
+    "length": (np.int64, 0),
+    "ingest": (np.int64, -1),
+    "optimal": (np.int8, -1),  # 1 true, 0 false, -1 unknown
+    "success": (np.int8, -1),
+    "source_has_actions": (np.bool_, False),
+    "actions_stripped": (np.bool_, False),
+    "terminal_obs": (np.bool_, False),
+    "source_kind": ("str", ""),
+    "source_uri": ("str", ""),
+    "source_key": ("str", ""),
+    "content_hash": ("str", ""),
+    "task": ("str", ""),
+    "quality": ("str", ""),
+    "tags": ("str", "[]"),  # JSON list
+    "splits": ("str", "{}"),  # JSON object
+    "streams": ("str", "[]"),  # JSON list
+    "attrs": ("str", "{}"),  # JSON object: source metadata kept verbatim
+    "report": ("str", ""),  # JSON object or "" (e.g. a sync report)
+}
+JSON_COLUMNS = {"tags", "splits", "streams", "attrs", "report"}
+
+
+def _tri_in(v: bool | None) -> int:
+    return -1 if v is None else int(bool(v))
+
+
+def _tri_out(v: int) -> bool | None:
+    return None if v < 0 else bool(v)
+
+
+def create_columns(group: zarr.Group) -> None:
+    for name, (dtype, fill) in COLUMNS.items():
+        if dtype == "str":
+            group.create_array(name, shape=(0,), dtype=str, chunks=(ROW_CHUNK,), fill_value="")
+        else:
+            group.create_array(name, shape=(0,), dtype=dtype, chunks=(ROW_CHUNK,), fill_value=fill)
+
+
+class Table:
+    """In-memory copy of the committed columns plus write-through helpers."""
+
+    def __init__(self, group: zarr.Group, n: int) -> None:
+        self.group = group
+        self.n = n
+        self.cols: dict[str, np.ndarray] = {}
+        for name in COLUMNS:
+            arr = group[name]
+            data = arr[:n] if n else np.zeros((0,), dtype=object if COLUMNS[name][0] == "str" else COLUMNS[name][0])
+            if COLUMNS[name][0] == "str":
+                data = np.asarray(data, dtype=object)
+            self.cols[name] = data
+        self._records: list[EpisodeRecord] | None = None
+
+    # -- reading ---------------------------------------------------------------------------
+    def record(self, i: int) -> EpisodeRecord:
+        c = self.cols
+        stripped = bool(c["actions_stripped"][i])
+        return EpisodeRecord(
+            id=i,
+            start=int(c["start"][i]),
+            length=int(c["length"][i]),
+            source_kind=str(c["source_kind"][i]),
+            source_uri=str(c["source_uri"][i]),
+            source_key=str(c["source_key"][i]),
+            content_hash=str(c["content_hash"][i]),
+            task=str(c["task"][i]),
+            optimal=_tri_out(int(c["optimal"][i])),
+            has_actions=bool(c["source_has_actions"][i]) and not stripped,
+            actions_stripped=stripped,
+            success=_tri_out(int(c["success"][i])),
+            quality=str(c["quality"][i]) or None,
+            tags=json.loads(c["tags"][i] or "[]"),
+            splits=json.loads(c["splits"][i] or "{}"),
+            streams=json.loads(c["streams"][i] or "[]"),
+            terminal_obs=bool(c["terminal_obs"][i]),
+            ingest=int(c["ingest"][i]),
+        )
+
+    def records(self) -> list[EpisodeRecord]:
+        if self._records is None:
+            self._records = [self.record(i) for i in range(self.n)]
+        return self._records
+
+    def json_value(self, column: str, i: int) -> Any:
+        raw = self.cols[column][i]
+        return json.loads(raw) if raw else None
+
+    # -- writing (uncommitted until the store's commit) -------------------------------------
+    def write_row(self, i: int, row: dict[str, Any]) -> None:
+        """Write row ``i`` into every column array (growing them), not yet committed."""
+        for name, (dtype, fill) in COLUMNS.items():
+            arr = self.group[name]
+            if arr.shape[0] < i + 1:
+                arr.resize((_capacity(i + 1),))
+            value = row.get(name, fill)
+            arr[i] = _encode(name, value)
+
+    def apply_row(self, i: int, row: dict[str, Any]) -> None:
+        """After commit: reflect a written row in memory."""
+        for name, (dtype, fill) in COLUMNS.items():
+            value = _encode(name, row.get(name, fill))
+            col = self.cols[name]
+            if i >= col.shape[0]:
+                col = np.concatenate([col, np.empty((i + 1 - col.shape[0],), dtype=col.dtype)])
+            col[i] = value
+            self.cols[name] = col
+        self.n = max(self.n, i + 1)
+        self._records = None
+
+    def write_column_values(self, name: str, ids: np.ndarray, values: list[Any]) -> None:
+        """Overwrite ``name`` at ``ids`` on disk and in memory (label / split)."""
+        arr = self.group[name]
+        col = self.cols[name]
+        for i, v in zip(ids.tolist(), values, strict=True):
+            col[i] = _encode(name, v)
+        # write whole touched chunks at once: one read-modify-write per chunk
+        for c in sorted({i // ROW_CHUNK for i in ids.tolist()}):
+            lo, hi = c * ROW_CHUNK, min((c + 1) * ROW_CHUNK, self.n)
+            if COLUMNS[name][0] == "str":
+                arr[lo:hi] = np.asarray(col[lo:hi], dtype=str)
+            else:
+                arr[lo:hi] = col[lo:hi]
+        self._records = None
+
+    def truncate(self) -> None:
+        """Drop uncommitted rows left by an interrupted writer."""
+        for name in COLUMNS:
+            arr = self.group[name]
+            if arr.shape[0] > self.n:
+                arr.resize((self.n,))
+
+
+def _capacity(n: int) -> int:
+    return ((n + ROW_CHUNK - 1) // ROW_CHUNK) * ROW_CHUNK if n > 64 else n
+
+
+def _encode(name: str, value: Any) -> Any:
+    dtype = COLUMNS[name][0]
+    if name in ("optimal", "success"):
+        return _tri_in(value) if not isinstance(value, (int, np.integer)) or isinstance(value, bool) else int(value)
+    if name in JSON_COLUMNS:
+        if isinstance(value, str):
+            return value
+        return json.dumps(value, sort_keys=True, default=_json_default) if value is not None else ""
+    if dtype == "str":
+        return "" if value is None else str(value)
+    return value
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, bytes):
+        return obj.decode("utf-8", errors="replace")
+    raise TypeError(f"not JSON-serialisable: {type(obj).__name__}")

@@ -1,0 +1,540 @@
+"""The episode store: one zarr v3 hierarchy holding every episode with honest flags.
+
+Layout (the contract is ``docs/store-format.md``)::
+
+    zarr.json                 root group; attribute ``ldp_data`` = StoreInfo (the commit point)
+    data/<stream>             per-step arrays concatenated over episodes (images sharded)
+    data/action_valid         per-step bool: the action row is real (never fabricated)
+    meta/episode_ends         int64, one per episode (Diffusion Policy's convention)
+    meta/episodes/<column>    the episode table, one array per column
+    meta/provenance           JSON strings, one per command that changed the store
+    .ldp-lock                 the single-writer lock
+
+Appending writes the episode's rows past the committed counts, then its table row, then
+rewrites the root attribute with the new counts. Only that last (atomic) write makes the
+episode visible; a crash before it leaves rows that readers ignore and the next writer drops.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+import traceback
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec, ZstdCodec
+
+from ldp_data import __version__
+from ldp_data.episode import Episode
+from ldp_data.errors import (
+    EpisodeNotFoundError,
+    ReadOnlyStoreError,
+    StoreError,
+    StoreFormatError,
+)
+from ldp_data.models import SCHEMA_VERSION, CommitState, EpisodeRecord, ProvenanceRecord, StoreInfo, StreamSpec
+from ldp_data.store._lock import WriterLock
+from ldp_data.store._table import Table, create_columns
+from ldp_data.store.query import Query, as_query
+
+MANAGED_STREAMS = ("action_valid",)
+LOWDIM_CHUNK = 4096
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def make_codec(spec: str) -> Any:
+    """``'zstd:3'``, ``'blosc-lz4:5'``, ``'blosc-zstd:3'`` → a zarr v3 bytes-to-bytes codec."""
+    name, _, level_s = spec.partition(":")
+    level = int(level_s) if level_s else 3
+    if name == "zstd":
+        return ZstdCodec(level=level)
+    if name.startswith("blosc-"):
+        return BloscCodec(cname=name[6:], clevel=level, shuffle="noshuffle")
+    raise StoreError(f"unknown codec '{spec}' (use zstd:N, blosc-lz4:N or blosc-zstd:N)")
+
+
+def _fill_for(dtype: np.dtype) -> Any:
+    if np.issubdtype(dtype, np.floating):
+        return float("nan")
+    if dtype == np.bool_:
+        return False
+    return 0
+
+
+def _kind_for(name: str, arr: np.ndarray) -> str:
+    if name.endswith("_image"):
+        return "image"
+    if name == "action":
+        return "action"
+    if name.startswith("latent"):
+        return "latent"
+    if arr.dtype == np.bool_:
+        return "mask"
+    if arr.ndim == 1:
+        return "scalar"
+    return "lowdim"
+
+
+@dataclass(frozen=True)
+class AppendResult:
+    id: int | None  # None when the episode was a duplicate and nothing was written
+    duplicate: bool
+    duplicate_of: int | None = None
+
+
+class Store:
+    """Front object over a store directory. Open with :meth:`open`, :meth:`create` or
+    :meth:`open_or_create`; use as a context manager to release the writer lock."""
+
+    def __init__(self, root: zarr.Group, path: str, writable: bool, lock: WriterLock | None) -> None:
+        self._root = root
+        self.path = path
+        self.writable = writable
+        self._lock = lock
+        self.info = self._read_info()
+        self.table = Table(root["meta/episodes"], self.info.commit.n_episodes)
+        self._hashes: dict[str, int] | None = None
+        self._op: ProvenanceRecord | None = None
+        if writable:
+            self._recover()
+
+    # -- opening -------------------------------------------------------------------------
+    @classmethod
+    def create(
+        cls,
+        path: str | Path,
+        *,
+        image_codec: str = "zstd:3",
+        frames_per_chunk: int = 1,
+        steps_per_shard: int = 256,
+    ) -> Store:
+        p = Path(path)
+        if p.exists() and any(p.iterdir()):
+            raise StoreError(f"{p}: exists and is not empty; open it instead of creating it")
+        if steps_per_shard % frames_per_chunk:
+            raise StoreError("steps_per_shard must be a multiple of frames_per_chunk")
+        make_codec(image_codec)
+        p.mkdir(parents=True, exist_ok=True)
+        lock = WriterLock(p)
+        lock.acquire("create")
+        try:
+            root = zarr.open_group(str(p), mode="w", zarr_format=3)
+            data = root.create_group("data")
+            data.create_array("action_valid", shape=(0,), dtype=bool, chunks=(LOWDIM_CHUNK,), fill_value=False)
+            meta = root.create_group("meta")
+            meta.create_array("episode_ends", shape=(0,), dtype=np.int64, chunks=(LOWDIM_CHUNK,), fill_value=0)
+            meta.create_array("provenance", shape=(0,), dtype=str, chunks=(256,), fill_value="")
+            create_columns(meta.create_group("episodes"))
+            info = StoreInfo(created=_now(), tool_version=__version__, image_codec=image_codec,
+                             frames_per_chunk=frames_per_chunk, steps_per_shard=steps_per_shard)
+            info.streams["action_valid"] = StreamSpec(dtype="bool", shape=[], kind="mask", codec="zstd:3")
+            root.attrs["ldp_data"] = info.model_dump(mode="json")
+        except BaseException:
+            lock.release()
+            raise
+        return cls(root, str(p), writable=True, lock=lock)
+
+    @classmethod
+    def open(cls, path: str | Path, mode: str = "r", *, command: str = "") -> Store:
+        """``mode='r'`` reads (local path or any fsspec URL); ``mode='a'`` takes the writer lock."""
+        if mode not in ("r", "a"):
+            raise StoreError(f"mode must be 'r' or 'a', got '{mode}'")
+        spath = str(path)
+        is_url = "://" in spath
+        if not is_url and not (Path(spath) / "zarr.json").exists():
+            raise StoreError(f"{spath}: no store here (create one with an ingest command or Store.create)")
+        lock = None
+        if mode == "a":
+            if is_url:
+                raise StoreError(f"{spath}: remote stores are read-only; write to a local directory")
+            lock = WriterLock(Path(spath))
+            lock.acquire(command)
+        try:
+            root = zarr.open_group(spath, mode="r" if mode == "r" else "r+", zarr_format=3)
+            return cls(root, spath, writable=mode == "a", lock=lock)
+        except BaseException:
+            if lock:
+                lock.release()
+            raise
+
+    @classmethod
+    def open_or_create(cls, path: str | Path, *, command: str = "", **create_kw: Any) -> Store:
+        p = Path(path)
+        if (p / "zarr.json").exists():
+            return cls.open(p, mode="a", command=command)
+        return cls.create(p, **create_kw)
+
+    def close(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+        self.writable = False
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _read_info(self) -> StoreInfo:
+        raw = self._root.attrs.get("ldp_data")
+        if not isinstance(raw, dict) or raw.get("format") != "ldp-data-store":
+            raise StoreError(f"{self.path}: a zarr group, but not an ldp-data store")
+        version = raw.get("schema_version")
+        if version != SCHEMA_VERSION:
+            raise StoreError(
+                f"{self.path}: store format version {version}, this ldp-data reads version "
+                f"{SCHEMA_VERSION}; upgrade ldp-data (or migrate the store)"
+            )
+        return StoreInfo.model_validate(raw)
+
+    def _recover(self) -> None:
+        """Drop whatever an interrupted writer left past the commit point."""
+        n_steps = self.info.commit.n_steps
+        data = self._root["data"]
+        for name, arr in list(_iter_arrays(data)):
+            if name not in self.info.streams:
+                del data[name]
+            elif arr.shape[0] > n_steps:
+                arr.resize((n_steps, *arr.shape[1:]))
+        ends = self._root["meta/episode_ends"]
+        if ends.shape[0] > self.info.commit.n_episodes:
+            ends.resize((self.info.commit.n_episodes,))
+        self.table.truncate()
+        self._apply_pending_journal()
+
+    # -- reading -------------------------------------------------------------------------
+    @property
+    def n_episodes(self) -> int:
+        return self.info.commit.n_episodes
+
+    @property
+    def n_steps(self) -> int:
+        return self.info.commit.n_steps
+
+    @property
+    def stream_specs(self) -> dict[str, StreamSpec]:
+        return dict(self.info.streams)
+
+    @property
+    def stream_names(self) -> list[str]:
+        return [n for n in self.info.streams if n not in MANAGED_STREAMS]
+
+    @property
+    def episode_ends(self) -> np.ndarray:
+        n = self.n_episodes
+        return self._root["meta/episode_ends"][:n] if n else np.zeros((0,), np.int64)
+
+    def array(self, stream: str) -> zarr.Array:
+        """The whole concatenated zarr array of ``stream`` (rows past ``n_steps`` are not data)."""
+        if stream not in self.info.streams:
+            raise StoreError(f"{self.path}: no stream '{stream}' (streams: {', '.join(self.info.streams)})")
+        return self._root[f"data/{stream}"]
+
+    def episodes(self, query: str | Query | None = None) -> list[EpisodeRecord]:
+        return as_query(query).filter(self.table.records())
+
+    def episode(self, ep_id: int) -> EpisodeRecord:
+        if not 0 <= ep_id < self.n_episodes:
+            raise EpisodeNotFoundError(f"{self.path}: no episode {ep_id} (store has {self.n_episodes})")
+        return self.table.records()[ep_id]
+
+    def episode_attrs(self, ep_id: int) -> dict[str, Any]:
+        self.episode(ep_id)
+        return self.table.json_value("attrs", ep_id) or {}
+
+    def episode_report(self, ep_id: int) -> dict[str, Any] | None:
+        self.episode(ep_id)
+        return self.table.json_value("report", ep_id)
+
+    def read_steps(
+        self, ep_id: int, start: int = 0, stop: int | None = None, streams: Sequence[str] | None = None,
+        *, include_stripped: bool = False,
+    ) -> dict[str, np.ndarray]:
+        """Steps ``[start, stop)`` of one episode (episode-relative), for the chosen streams.
+
+        ``action`` comes with ``action_valid``; a stripped episode's actions read as NaN with a
+        False mask unless ``include_stripped``.
+        """
+        rec = self.episode(ep_id)
+        stop = rec.length if stop is None else stop
+        if not 0 <= start <= stop <= rec.length:
+            raise StoreError(f"episode {ep_id}: steps [{start}, {stop}) outside [0, {rec.length})")
+        if streams is not None:
+            names = list(streams)
+        else:
+            names = [s for s in rec.streams if s not in MANAGED_STREAMS]
+            if "action" in self.info.streams and "action" not in names:
+                names.append("action")  # action-free episodes read as NaN rows, mask False
+        if "action" in names and "action_valid" not in names:
+            names.append("action_valid")
+        lo, hi = rec.start + start, rec.start + stop
+        out: dict[str, np.ndarray] = {}
+        for name in names:
+            if name not in self.info.streams:
+                raise StoreError(f"{self.path}: episode {ep_id}: no stream '{name}'")
+            out[name] = self._root[f"data/{name}"][lo:hi]
+        if rec.actions_stripped and not include_stripped:
+            if "action" in out:
+                out["action"] = np.full_like(out["action"], np.nan)
+            out["action_valid"] = np.zeros((hi - lo,), dtype=bool)
+        return out
+
+    def read_episode(
+        self, ep_id: int, streams: Sequence[str] | None = None, *, include_stripped: bool = False
+    ) -> dict[str, np.ndarray]:
+        return self.read_steps(ep_id, 0, None, streams, include_stripped=include_stripped)
+
+    def provenance(self) -> list[ProvenanceRecord]:
+        arr = self._root["meta/provenance"]
+        return [ProvenanceRecord.model_validate_json(s) for s in arr[:] if s]
+
+    def find_hash(self, content_hash: str) -> int | None:
+        if self._hashes is None:
+            self._hashes = {str(h): i for i, h in enumerate(self.table.cols["content_hash"][: self.n_episodes])}
+        return self._hashes.get(content_hash)
+
+    # -- writing -------------------------------------------------------------------------
+    def _check_writable(self) -> None:
+        if not self.writable:
+            raise ReadOnlyStoreError(
+                f"{self.path}: opened read-only; use Store.open(path, mode='a') to write"
+            )
+
+    @contextlib.contextmanager
+    def operation(self, command: str, args: dict[str, Any] | None = None) -> Iterator[ProvenanceRecord]:
+        """Record a command in the provenance log; ``summary`` on the yielded record is kept."""
+        self._check_writable()
+        if self._op is not None:  # nested: the outer record covers it
+            yield self._op
+            return
+        arr = self._root["meta/provenance"]
+        index = len([s for s in arr[:] if s]) if arr.shape[0] else 0
+        rec = ProvenanceRecord(index=index, command=command, args=_jsonable(args or {}),
+                               tool_version=__version__, started=_now())
+        self._op = rec
+        try:
+            yield rec
+            rec.status = "ok"
+        except BaseException as exc:
+            rec.status = "failed"
+            rec.summary.setdefault("error", f"{type(exc).__name__}: {exc}"[:500])
+            raise
+        finally:
+            rec.finished = _now()
+            self._op = None
+            if arr.shape[0] < index + 1:
+                arr.resize((index + 1,))
+            arr[index] = rec.model_dump_json()
+
+    def append_episode(self, ep: Episode) -> AppendResult:
+        """Validate and append one episode atomically; a duplicate (same hash) adds nothing."""
+        self._check_writable()
+        ep.validate()
+        digest = ep.content_hash()
+        dup = self.find_hash(digest)
+        if dup is not None:
+            return AppendResult(id=None, duplicate=True, duplicate_of=dup)
+        new_specs = self._check_streams(ep)
+
+        start, n = self.info.commit.n_steps, ep.length
+        stop = start + n
+        streams = dict(ep.streams)
+        action = streams.get("action")
+        valid = np.isfinite(action).all(axis=1) if action is not None else np.zeros((n,), dtype=bool)
+        streams["action_valid"] = valid
+
+        data = self._root["data"]
+        for name, spec in new_specs.items():
+            self._create_stream(name, spec, streams[name])
+        for name in self.info.streams.keys() | new_specs.keys():
+            arr = data[name]
+            if arr.shape[0] < stop:
+                arr.resize((stop, *arr.shape[1:]))
+            if name in streams:
+                arr[start:stop] = streams[name]
+            elif arr.shape[0] > start:  # not this episode's stream: make sure old garbage is gone
+                spec = new_specs.get(name) or self.info.streams[name]
+                arr[start:stop] = np.full((n, *spec.shape), _fill_for(np.dtype(spec.dtype)), dtype=spec.dtype)
+
+        i = self.info.commit.n_episodes
+        ends = self._root["meta/episode_ends"]
+        if ends.shape[0] < i + 1:
+            ends.resize((i + 1,))
+        ends[i] = stop
+        row = {
+            "start": start, "length": n, "ingest": self._op.index if self._op else -1,
+            "optimal": ep.optimal, "success": ep.success,
+            "source_has_actions": bool(valid.any()), "actions_stripped": bool(ep.actions_hidden),
+            "terminal_obs": ep.terminal_obs, "source_kind": ep.source_kind,
+            "source_uri": ep.source_uri, "source_key": ep.source_key, "content_hash": digest,
+            "task": ep.task, "quality": ep.quality or "", "tags": sorted(set(ep.tags)), "splits": {},
+            "streams": sorted(ep.streams), "attrs": ep.attrs, "report": ep.report,
+        }
+        self.table.write_row(i, row)
+
+        info = self.info.model_copy(deep=True)
+        info.streams.update(new_specs)
+        info.commit = CommitState(n_episodes=i + 1, n_steps=stop, revision=info.commit.revision + 1)
+        self._commit(info)
+        self.table.apply_row(i, row)
+        if self._hashes is not None:
+            self._hashes[digest] = i
+        return AppendResult(id=i, duplicate=False)
+
+    def snapshot(self) -> StoreInfo:
+        """The current commit state, for :meth:`rollback`."""
+        return self.info.model_copy(deep=True)
+
+    def rollback(self, to: StoreInfo) -> None:
+        """Undo every append since ``to`` (a :meth:`snapshot`): an ingest command undoing itself."""
+        self._check_writable()
+        if to.commit.n_episodes > self.n_episodes:
+            raise StoreError("rollback target is newer than the store")
+        info = to.model_copy(deep=True)
+        info.commit.revision = self.info.commit.revision + 1
+        self._commit(info)
+        self.table = Table(self._root["meta/episodes"], info.commit.n_episodes)
+        self._hashes = None
+        self._recover()
+
+    def _commit(self, info: StoreInfo) -> None:
+        self._root.attrs["ldp_data"] = info.model_dump(mode="json")  # atomic file replace
+        self.info = info
+
+    def _check_streams(self, ep: Episode) -> dict[str, StreamSpec]:
+        new: dict[str, StreamSpec] = {}
+        for name, arr in ep.streams.items():
+            if name in MANAGED_STREAMS:
+                raise StoreFormatError(f"{ep.source_uri}: {ep.source_key}: '{name}' is managed by the store")
+            spec = self.info.streams.get(name)
+            per_step = list(arr.shape[1:])
+            if spec is None:
+                info = ep.stream_info.get(name)
+                kind = _kind_for(name, arr)
+                dtype = np.float32 if name == "action" else arr.dtype
+                new[name] = StreamSpec(
+                    dtype=np.dtype(dtype).name,
+                    shape=per_step, kind=kind,  # type: ignore[arg-type]
+                    names=info.names if info else None, units=info.units if info else None,
+                    rate_hz=info.rate_hz if info else None, source=info.source if info else None,
+                    resize=info.resize if info else None,
+                    codec=self.info.image_codec if kind == "image" else "zstd:3",
+                    frames_per_chunk=self.info.frames_per_chunk if kind == "image" else LOWDIM_CHUNK,
+                    steps_per_shard=self.info.steps_per_shard if kind == "image" else None,
+                )
+                continue
+            if per_step != spec.shape:
+                hint = " (resize images on ingest, e.g. --image-size)" if spec.kind == "image" else ""
+                raise StoreFormatError(
+                    f"{ep.source_uri}: {ep.source_key}: {name}: per-step shape {per_step} does not match "
+                    f"the store's {spec.shape}{hint}"
+                )
+            if not np.can_cast(arr.dtype, np.dtype(spec.dtype), casting="same_kind"):
+                raise StoreFormatError(
+                    f"{ep.source_uri}: {ep.source_key}: {name}: dtype {arr.dtype} does not fit the store's {spec.dtype}"
+                )
+        return new
+
+    def _create_stream(self, name: str, spec: StreamSpec, sample: np.ndarray) -> None:
+        data = self._root["data"]
+        n = self.info.commit.n_steps
+        shape = (n, *spec.shape)
+        fill = _fill_for(np.dtype(spec.dtype))
+        codec = make_codec(spec.codec)
+        if spec.kind == "image":
+            chunks = (spec.frames_per_chunk, *spec.shape)
+            shards = (spec.steps_per_shard or spec.frames_per_chunk, *spec.shape)
+            data.create_array(name, shape=shape, dtype=spec.dtype, chunks=chunks, shards=shards,
+                              compressors=codec, fill_value=fill)
+        else:
+            chunks = (LOWDIM_CHUNK, *spec.shape)
+            data.create_array(name, shape=shape, dtype=spec.dtype, chunks=chunks, compressors=codec,
+                              fill_value=fill)
+
+    # -- table edits (label / split): journalled so a crash cannot half-apply them -------------
+    def update_episodes(self, changes: dict[str, tuple[np.ndarray, list[Any]]]) -> None:
+        """Set ``column -> (ids, values)``; written through a journal, then committed."""
+        self._check_writable()
+        if not changes:
+            return
+        journal = {col: [ids.tolist(), vals] for col, (ids, vals) in changes.items()}
+        meta = self._root["meta"]
+        meta.attrs["pending_update"] = json.loads(json.dumps(journal, default=str))
+        self._apply_journal(journal)
+
+    def _apply_pending_journal(self) -> None:
+        pending = self._root["meta"].attrs.get("pending_update")
+        if pending:
+            self._apply_journal(pending)  # type: ignore[arg-type]
+
+    def _apply_journal(self, journal: dict[str, Any]) -> None:
+        for col, (ids, vals) in journal.items():
+            self.table.write_column_values(col, np.asarray(ids, dtype=np.int64), list(vals))
+        meta = self._root["meta"]
+        attrs = dict(meta.attrs)
+        attrs.pop("pending_update", None)
+        meta.attrs.clear()
+        meta.attrs.update(attrs)
+        info = self.info.model_copy(deep=True)
+        info.commit.revision += 1
+        self._commit(info)
+
+    def set_episode_report(self, ep_id: int, report: dict[str, Any]) -> None:
+        self.episode(ep_id)
+        self.update_episodes({"report": (np.array([ep_id]), [report])})
+
+    def add_stream_spec(self, name: str, spec: StreamSpec) -> None:
+        """Register (or replace) a derived stream's spec after writing ``data/<name>``."""
+        self._check_writable()
+        info = self.info.model_copy(deep=True)
+        info.streams[name] = spec
+        info.commit.revision += 1
+        self._commit(info)
+
+    def create_derived_stream(self, name: str, shape: Sequence[int], dtype: str,
+                              derived_from: dict[str, Any], kind: str = "latent") -> zarr.Array:
+        """Create (replacing any old one) ``data/<name>`` sized to every committed step."""
+        self._check_writable()
+        data = self._root["data"]
+        if name in self.info.streams:
+            info = self.info.model_copy(deep=True)
+            del info.streams[name]
+            self._commit(info)
+        with contextlib.suppress(KeyError):
+            del data[name]
+        n = self.n_steps
+        arr = data.create_array(name, shape=(n, *shape), dtype=dtype, chunks=(LOWDIM_CHUNK, *shape),
+                                compressors=make_codec("zstd:3"), fill_value=_fill_for(np.dtype(dtype)))
+        self._pending_derived = StreamSpec(dtype=dtype, shape=list(shape), kind=kind,  # type: ignore[arg-type]
+                                           codec="zstd:3", frames_per_chunk=LOWDIM_CHUNK,
+                                           derived_from=derived_from)
+        return arr
+
+    def commit_derived_stream(self, name: str) -> None:
+        self.add_stream_spec(name, self._pending_derived)
+
+
+def _iter_arrays(group: zarr.Group, prefix: str = "") -> Iterator[tuple[str, zarr.Array]]:
+    for key, node in group.members():
+        name = f"{prefix}{key}"
+        if isinstance(node, zarr.Array):
+            yield name, node
+        else:
+            yield from _iter_arrays(node, prefix=f"{name}/")
+
+
+def _jsonable(obj: Any) -> Any:
+    try:
+        return json.loads(json.dumps(obj, default=str))
+    except (TypeError, ValueError):
+        return {"repr": repr(obj), "trace": traceback.format_exc(limit=1)}

@@ -1,0 +1,1 @@
+"""Generators of small, realistic test data (robomimic-format files, synthetic scenes)."""
