@@ -127,7 +127,7 @@ class Store:
         lock = WriterLock(p)
         lock.acquire("create")
         try:
-            root = zarr.open_group(str(p), mode="w", zarr_format=3)
+            root = zarr.open_group(str(p), mode="a", zarr_format=3)
             data = root.create_group("data")
             data.create_array("action_valid", shape=(0,), dtype=bool, chunks=(LOWDIM_CHUNK,), fill_value=False)
             meta = root.create_group("meta")
@@ -400,10 +400,8 @@ class Store:
         self._check_writable()
         if to.commit.n_episodes > self.n_episodes:
             raise StoreError("rollback target is newer than the store")
-        info = to.model_copy(deep=True)
-        info.commit.revision = self.info.commit.revision + 1
-        self._commit(info)
-        self.table = Table(self._root["meta/episodes"], info.commit.n_episodes)
+        self._commit(to.model_copy(deep=True))
+        self.table = Table(self._root["meta/episodes"], to.commit.n_episodes)
         self._hashes = None
         self._recover()
 

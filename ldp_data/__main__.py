@@ -1,0 +1,3 @@
+from ldp_data.cli import main
+
+main()

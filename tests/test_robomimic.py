@@ -1,0 +1,206 @@
+"""robomimic ingest: demo naming, obs/next_obs, masks → tags/quality, flags, options, bad inputs."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from ldp_data.errors import SourceError, SourceFieldError
+from ldp_data.sources.base import ingest_sources, resize_images
+from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource, demo_keys_sorted
+from ldp_data.store import Store
+
+from .helpers import assert_one_line_error, run_cli, store_fingerprint
+
+MakeFile = Callable[..., Path]
+
+
+def ingest(store_path: Path, *files: Path, **opts: object) -> dict:
+    with Store.open_or_create(store_path) as st:
+        o = RobomimicOptions(**opts)  # type: ignore[arg-type]
+        return ingest_sources(st, [lambda f=f: RobomimicSource(f, o) for f in files],
+                              command="ingest robomimic", args={}).as_dict()
+
+
+def test_numeric_demo_order() -> None:
+    assert demo_keys_sorted(["demo_10", "demo_2", "demo_1", "mask", "demo_x"]) == ["demo_1", "demo_2", "demo_10"]
+
+
+@pytest.mark.parametrize("first,skip", [(0, ()), (1, ()), (0, (1, 3))])
+def test_every_demo_read_back_equal(make_robomimic: MakeFile, store_path: Path, first: int, skip: tuple) -> None:
+    path = make_robomimic(n_demos=4, length=[5, 11, 7, 9], first_index=first, skip=skip)
+    summary = ingest(store_path, path)
+    assert summary["added"] == 4 and summary["steps_added"] == 5 + 11 + 7 + 9 + 4
+    st = Store.open(store_path)
+    with h5py.File(path) as f:
+        names = demo_keys_sorted(list(f["data"]))
+        assert [r.source_key for r in st.episodes()] == [f"data/{n}" for n in names]
+        for rec, name in zip(st.episodes(), names, strict=True):
+            g = f["data"][name]
+            n = g["actions"].shape[0]
+            assert rec.length == n + 1 and rec.terminal_obs
+            got = st.read_episode(rec.id)
+            for key in g["obs"]:
+                want = np.concatenate([g["obs"][key][()], g["next_obs"][key][-1:]])
+                np.testing.assert_array_equal(got[f"obs/{key}"], want.astype(got[f"obs/{key}"].dtype))
+            np.testing.assert_allclose(got["action"][:n], g["actions"][()], rtol=1e-6)
+            assert np.isnan(got["action"][n]).all() and got["action_valid"].tolist() == [True] * n + [False]
+            np.testing.assert_array_equal(got["state"][:n], g["states"][()])
+            np.testing.assert_array_equal(got["reward"][:n], g["rewards"][()])
+            np.testing.assert_array_equal(got["done"][:n], g["dones"][()].astype(bool))
+            assert st.episode_attrs(rec.id)["model_file"] == g.attrs["model_file"]
+            assert st.episode_attrs(rec.id)["file"]["env_args"]["env_name"] == "Lift"
+            assert rec.task == "Lift" and rec.optimal is True and rec.has_actions
+
+
+def test_masks_become_tags_and_quality(make_robomimic: MakeFile, store_path: Path) -> None:
+    masks = {"better": [0], "okay": [1], "worse": [2, 3], "train": [0, 1, 2], "valid": [3],
+             "worse_operator_1": [2], "worse_operator_2": [3], "okay_better": [0, 1]}
+    path = make_robomimic(n_demos=4, masks=masks)
+    ingest(store_path, path)
+    st = Store.open(store_path)
+    recs = st.episodes()
+    assert [r.quality for r in recs] == ["better", "okay", "worse", "worse"]
+    assert recs[0].tags == ["better", "okay_better", "train"]
+    assert recs[3].tags == ["valid", "worse", "worse_operator_2"]
+    assert st.episode_attrs(2)["operator"] == "worse_1" and st.episode_attrs(3)["operator"] == "worse_2"
+    assert [r.id for r in st.episodes("tag:worse*")] == [2, 3]
+    assert [r.id for r in st.episodes("quality=okay")] == [1]
+
+
+def test_same_file_twice_adds_nothing(make_robomimic: MakeFile, store_path: Path) -> None:
+    path = make_robomimic(n_demos=3)
+    ingest(store_path, path)
+    before = store_fingerprint(store_path)
+    again = ingest(store_path, path)
+    assert again["added"] == 0 and again["duplicates"] == 3
+    assert store_fingerprint(store_path) == before
+
+
+def test_obs_keys_image_size_and_flip(make_robomimic: MakeFile, store_path: Path) -> None:
+    path = make_robomimic(n_demos=2, image_size=84)
+    ingest(store_path, path, obs_keys=["agentview_image", "robot0_eef_pos"], image_size=(64, 64), flip_images=True)
+    st = Store.open(store_path)
+    assert sorted(s for s in st.stream_names if s.startswith("obs/")) == ["obs/agentview_image", "obs/robot0_eef_pos"]
+    spec = st.stream_specs["obs/agentview_image"]
+    assert spec.shape == [64, 64, 3] and spec.resize == "area 84x84->64x64"
+    with h5py.File(path) as f:
+        src = f["data/demo_0/obs/agentview_image"][()]
+    want = resize_images(np.ascontiguousarray(src[:, ::-1]), (64, 64))
+    np.testing.assert_array_equal(st.read_episode(0)["obs/agentview_image"][:-1], want)
+
+
+def test_resize_is_area_average() -> None:
+    frames = np.zeros((1, 4, 4, 3), np.uint8)
+    frames[0, :2, :2] = 200  # top-left 2x2 block bright
+    out = resize_images(frames, (2, 2))
+    assert out[0, 0, 0, 0] == 200 and out[0, 1, 1, 0] == 0
+
+
+def test_flags_options(make_robomimic: MakeFile, store_path: Path) -> None:
+    rollouts = make_robomimic("rollouts.hdf5", n_demos=4, success=[True, False, False, True], seed=5)
+    ingest(store_path, rollouts, optimality="from-success")
+    demos = make_robomimic("demos.hdf5", n_demos=2, seed=9)
+    ingest(store_path, demos, no_actions=True)
+    st = Store.open(store_path)
+    assert [(r.success, r.optimal) for r in st.episodes("key=data/demo_* and source=robomimic")][:4] == [
+        (True, True), (False, False), (False, False), (True, True)]
+    af = st.episodes("uri=*demos.hdf5")
+    assert all(r.has_actions is False and r.actions_stripped and r.optimal for r in af)
+    assert not st.read_episode(af[0].id)["action_valid"].any()
+    assert st.read_episode(af[0].id, include_stripped=True)["action_valid"][:-1].all()
+
+
+def test_from_success_without_recorded_success_is_an_error(make_robomimic: MakeFile, store_path: Path) -> None:
+    path = make_robomimic(n_demos=2)
+    with pytest.raises(SourceFieldError, match=r"demo_0: success: .*records no success"):
+        ingest(store_path, path, optimality="from-success")
+    ingest(store_path, path, optimality="from-success", success_from="rewards")
+    assert all(r.success is True for r in Store.open(store_path).episodes())
+
+
+# -- bad inputs: one line naming file / demo / field, store unchanged --------------------------
+
+def _corrupt(kind: str, path: Path) -> tuple[str, ...]:
+    """Damage a good file in one way; return the pieces the error line must name."""
+    if kind == "not-hdf5":
+        path.write_text("this is not an HDF5 file\n")
+        return (path.name, "not an HDF5 file")
+    if kind == "empty":
+        path.write_bytes(b"")
+        return (path.name, "empty file")
+    if kind == "truncated":
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) // 3])
+        return (path.name,)
+    with h5py.File(path, "r+") as f:
+        g = f["data/demo_1"]
+        if kind == "length-mismatch":
+            obs = g["obs/robot0_eef_pos"][()]
+            del g["obs/robot0_eef_pos"]
+            g["obs/robot0_eef_pos"] = obs[:-2]
+            return (path.name, "demo_1", "obs/robot0_eef_pos", "steps")
+        if kind == "nan-actions":
+            a = g["actions"][()]
+            a[3, 2] = np.nan
+            g["actions"][...] = a
+            return (path.name, "demo_1", "actions", "NaN", "step 3")
+        if kind == "missing-key":
+            del g["obs/robot0_gripper_qpos"]
+            return (path.name, "demo_1", "obs/robot0_gripper_qpos", "missing")
+        if kind == "image-dtype":
+            img = g["obs/agentview_image"][()].astype(np.float32)
+            del g["obs/agentview_image"]
+            g["obs/agentview_image"] = img
+            return (path.name, "demo_1", "obs/agentview_image", "uint8")
+        if kind == "no-demos":
+            for k in list(f["data"]):
+                del f["data"][k]
+            return (path.name, "no data/demo_*")
+    raise ValueError(kind)
+
+
+BAD = ["not-hdf5", "empty", "truncated", "length-mismatch", "nan-actions", "missing-key", "image-dtype", "no-demos"]
+
+
+@pytest.mark.parametrize("kind", BAD)
+def test_bad_input_library(make_robomimic: MakeFile, store_path: Path, kind: str) -> None:
+    good = make_robomimic("good.hdf5", n_demos=2, seed=1)
+    ingest(store_path, good)
+    before = store_fingerprint(store_path)
+    bad = make_robomimic("bad.hdf5", n_demos=3, seed=2)
+    needles = _corrupt(kind, bad)
+    with pytest.raises(SourceError) as err:
+        ingest(store_path, bad)
+    msg = str(err.value)
+    assert "\n" not in msg
+    for n in needles:
+        assert n in msg, (n, msg)
+    assert store_fingerprint(store_path) == before
+
+
+@pytest.mark.parametrize("kind", ["not-hdf5", "truncated", "nan-actions", "image-dtype"])
+def test_bad_input_cli_one_line(make_robomimic: MakeFile, store_path: Path, kind: str) -> None:
+    good = make_robomimic("good.hdf5", n_demos=2, seed=1)
+    run_cli("ingest", "robomimic", str(good), "--store", str(store_path), check=True)
+    before = store_fingerprint(store_path)
+    bad = make_robomimic("bad.hdf5", n_demos=3, seed=2)
+    needles = _corrupt(kind, bad)
+    proc = run_cli("ingest", "robomimic", str(good), str(bad), "--store", str(store_path))
+    line = assert_one_line_error(proc, *needles)
+    assert line.startswith("Source")
+    assert store_fingerprint(store_path) == before
+
+
+def test_file_level_env_args_are_kept(make_robomimic: MakeFile, store_path: Path) -> None:
+    path = make_robomimic(n_demos=1)
+    ingest(store_path, path)
+    attrs = Store.open(store_path).episode_attrs(0)
+    with h5py.File(path) as f:
+        assert attrs["file"]["env_args"] == json.loads(f["data"].attrs["env_args"])
+        assert attrs["num_samples"] == f["data/demo_0"].attrs["num_samples"]

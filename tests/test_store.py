@@ -1,0 +1,248 @@
+"""The store: append/read round trips, flags, crash safety, the writer lock, idempotence."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ldp_data.episode import Episode, StreamInfo
+from ldp_data.errors import (
+    EpisodeNotFoundError,
+    ReadOnlyStoreError,
+    StoreError,
+    StoreFormatError,
+    StoreLockedError,
+)
+from ldp_data.store import Store
+
+from .helpers import ROOT, store_fingerprint
+
+
+def make_episode(n: int, seed: int, *, actions: bool = True, key: str = "ep", image: int = 16,
+                 optimal: bool | None = True) -> Episode:
+    rng = np.random.default_rng(seed)
+    streams = {
+        "obs/agentview_image": rng.integers(0, 256, (n, image, image, 3), dtype=np.uint8),
+        "obs/robot0_eef_pos": rng.standard_normal((n, 3)).astype(np.float32),
+    }
+    if actions:
+        streams["action"] = rng.uniform(-1, 1, (n, 7)).astype(np.float32)
+    return Episode(streams=streams, source_kind="test", source_uri="mem", source_key=f"{key}_{seed}",
+                   optimal=optimal, stream_info={"obs/robot0_eef_pos": StreamInfo(names=["x", "y", "z"], units="m")})
+
+
+def test_round_trip_and_slices(store_path: Path) -> None:
+    eps = [make_episode(n, seed=i) for i, n in enumerate((5, 9, 3))]
+    with Store.create(store_path) as st, st.operation("test"):
+        ids = [st.append_episode(e).id for e in eps]
+    assert ids == [0, 1, 2]
+    st = Store.open(store_path)
+    assert st.n_episodes == 3 and st.n_steps == 17
+    assert st.episode_ends.tolist() == [5, 14, 17]
+    for i, e in enumerate(eps):
+        got = st.read_episode(i)
+        for name, arr in e.streams.items():
+            np.testing.assert_array_equal(got[name], arr)
+        assert got["action_valid"].all()
+    part = st.read_steps(1, 2, 6, streams=["obs/agentview_image"])
+    np.testing.assert_array_equal(part["obs/agentview_image"], eps[1].streams["obs/agentview_image"][2:6])
+    assert st.stream_specs["obs/robot0_eef_pos"].names == ["x", "y", "z"]
+    assert st.stream_specs["obs/robot0_eef_pos"].units == "m"
+    assert st.stream_specs["obs/agentview_image"].kind == "image"
+    with pytest.raises(EpisodeNotFoundError):
+        st.read_episode(3)
+    with pytest.raises(StoreError):
+        st.read_steps(0, 3, 9)
+
+
+def test_images_are_sharded_one_frame_per_chunk(store_path: Path) -> None:
+    with Store.create(store_path, steps_per_shard=8) as st, st.operation("test"):
+        st.append_episode(make_episode(20, seed=0))
+        arr = st.array("obs/agentview_image")
+        assert arr.chunks == (1, 16, 16, 3)
+        assert arr.shards == (8, 16, 16, 3)
+    shard_files = [p for p in (store_path / "data" / "obs" / "agentview_image" / "c").rglob("*") if p.is_file()]
+    assert len(shard_files) == 3  # 20 frames in shards of 8: three files, not twenty
+
+
+def test_action_free_episode_reads_nan_and_mask(store_path: Path) -> None:
+    with Store.create(store_path) as st, st.operation("test"):
+        st.append_episode(make_episode(4, seed=0))
+        st.append_episode(make_episode(6, seed=1, actions=False, optimal=True))
+    st = Store.open(store_path)
+    rec = st.episode(1)
+    assert rec.has_actions is False and rec.optimal is True
+    got = st.read_episode(1)
+    assert np.isnan(got["action"]).all() and not got["action_valid"].any()
+    assert st.episodes("has_actions=false")[0].id == 1
+
+
+def test_duplicate_content_adds_nothing(store_path: Path) -> None:
+    e = make_episode(5, seed=3)
+    with Store.create(store_path) as st, st.operation("test"):
+        first = st.append_episode(e)
+        again = st.append_episode(make_episode(5, seed=3))
+    assert first.id == 0 and again.duplicate and again.duplicate_of == 0 and again.id is None
+    assert Store.open(store_path).n_episodes == 1
+
+
+def test_shape_mismatch_is_refused_with_a_hint(store_path: Path) -> None:
+    with Store.create(store_path) as st, st.operation("test"):
+        st.append_episode(make_episode(5, seed=0, image=16))
+        before = (st.n_episodes, st.n_steps)
+        with pytest.raises(StoreFormatError, match=r"obs/agentview_image.*\[16, 16, 3\].*--image-size"):
+            st.append_episode(make_episode(5, seed=1, image=8))
+        assert (st.n_episodes, st.n_steps) == before
+
+
+def test_read_only_store_refuses_writes(store_path: Path) -> None:
+    Store.create(store_path).close()
+    st = Store.open(store_path)
+    with pytest.raises(ReadOnlyStoreError, match="mode='a'"):
+        st.append_episode(make_episode(3, seed=0))
+
+
+def test_second_writer_is_refused_in_process_and_across_processes(store_path: Path) -> None:
+    with Store.create(store_path):
+        with pytest.raises(StoreLockedError, match="another writer holds the store"):
+            Store.open(store_path, mode="a")
+        code = f"from ldp_data.store import Store; Store.open({str(store_path)!r}, mode='a')"
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+        assert proc.returncode != 0 and "StoreLockedError" in proc.stderr
+        Store.open(store_path).close()  # readers are never blocked
+    Store.open(store_path, mode="a").close()  # released on close
+
+
+KILL_SCRIPT = textwrap.dedent(
+    """
+    import os, signal, sys
+    import numpy as np
+    from tests.test_store import make_episode
+    from ldp_data.store import Store
+    from ldp_data.store import store as store_mod
+    where = sys.argv[1]
+    st = Store.open_or_create({path!r})
+    commits = [0]
+    if where == "commit":
+        real_commit = store_mod.Store._commit
+        def commit(self, info):
+            commits[0] += 1
+            if commits[0] == 3:      # data and table row of the 3rd episode written, not committed
+                os.kill(os.getpid(), signal.SIGKILL)
+            real_commit(self, info)
+        store_mod.Store._commit = commit
+    else:
+        import zarr
+        real_set = zarr.Array.__setitem__
+        calls = [0]
+        def setitem(self, key, value):
+            calls[0] += 1
+            if st.n_episodes == 2 and calls[0] > 1 and self.ndim == 4:   # mid-way through episode 3's streams
+                os.kill(os.getpid(), signal.SIGKILL)
+            real_set(self, key, value)
+        zarr.Array.__setitem__ = setitem
+    with st.operation("test"):
+        for i in range(5):
+            st.append_episode(make_episode(7, seed=i))
+    """
+)
+
+
+@pytest.mark.parametrize("where", ["commit", "data"])
+def test_killed_writer_leaves_whole_episodes_and_accepts_rerun(store_path: Path, where: str) -> None:
+    script = KILL_SCRIPT.format(path=str(store_path))
+    proc = subprocess.run([sys.executable, "-c", script, where], capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == -9, proc.stderr  # SIGKILL
+    st = Store.open(store_path)
+    assert st.n_episodes == 2 and st.n_steps == 14
+    for i in range(2):
+        np.testing.assert_array_equal(st.read_episode(i)["obs/agentview_image"],
+                                      make_episode(7, seed=i).streams["obs/agentview_image"])
+    # the rerun takes the lock (the kernel dropped it), skips the two whole episodes, adds the rest
+    with Store.open(store_path, mode="a") as st, st.operation("rerun"):
+        results = [st.append_episode(make_episode(7, seed=i)) for i in range(5)]
+    assert [r.duplicate for r in results] == [True, True, False, False, False]
+    st = Store.open(store_path)
+    assert st.n_episodes == 5 and st.n_steps == 35
+    for i in range(5):
+        np.testing.assert_array_equal(st.read_episode(i)["action"], make_episode(7, seed=i).streams["action"])
+
+
+def test_rollback_restores_the_snapshot(store_path: Path) -> None:
+    with Store.create(store_path) as st, st.operation("test"):
+        st.append_episode(make_episode(4, seed=0))
+    before = store_fingerprint(store_path)
+    with Store.open(store_path, mode="a") as st:
+        snap = st.snapshot()
+        with st.operation("test"):
+            st.append_episode(make_episode(4, seed=1, key="other"))
+            st.append_episode(Episode(streams={"obs/new": np.zeros((3, 2), np.float32)}, source_kind="t",
+                                      source_uri="m", source_key="k"))
+        st.rollback(snap)
+    assert store_fingerprint(store_path) == before
+    assert "obs/new" not in Store.open(store_path).stream_specs
+
+
+def test_unknown_format_version_is_refused(store_path: Path) -> None:
+    import zarr
+
+    Store.create(store_path).close()
+    g = zarr.open_group(str(store_path), mode="r+")
+    info = dict(g.attrs["ldp_data"])
+    info["schema_version"] = 99
+    g.attrs["ldp_data"] = info
+    with pytest.raises(StoreError, match="format version 99"):
+        Store.open(store_path)
+
+
+def test_not_a_store(tmp_path: Path) -> None:
+    with pytest.raises(StoreError, match="no store here"):
+        Store.open(tmp_path / "nothing")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    with pytest.raises(StoreError, match="not empty"):
+        Store.create(tmp_path / "full")
+
+
+def test_fsspec_url_read(store_path: Path) -> None:
+    with Store.create(store_path) as st, st.operation("test"):
+        e = make_episode(4, seed=0)
+        st.append_episode(e)
+    st = Store.open(f"file://{store_path}")
+    np.testing.assert_array_equal(st.read_episode(0)["obs/agentview_image"], e.streams["obs/agentview_image"])
+    with pytest.raises(StoreError, match="read-only"):
+        Store.open(f"file://{store_path}", mode="a")
+
+
+def test_provenance_records_commands(store_path: Path) -> None:
+    with Store.create(store_path) as st:
+        with st.operation("ingest test", {"files": ["a"]}) as op:
+            st.append_episode(make_episode(3, seed=0))
+            op.summary["added"] = 1
+        with pytest.raises(RuntimeError), st.operation("failing"):
+            raise RuntimeError("boom")
+    recs = Store.open(store_path).provenance()
+    assert [(r.command, r.status) for r in recs] == [("ingest test", "ok"), ("failing", "failed")]
+    assert recs[0].args == {"files": ["a"]} and recs[0].summary == {"added": 1}
+    assert "boom" in recs[1].summary["error"]
+    assert Store.open(store_path).episode(0).ingest == 0
+
+
+def test_episode_validation_messages() -> None:
+    e = make_episode(4, seed=0)
+    e.streams["action"] = e.streams["action"][:3]
+    with pytest.raises(StoreFormatError, match="action: has 3 steps but the episode has 4"):
+        e.validate()
+    e = make_episode(4, seed=0)
+    e.streams["obs/agentview_image"] = e.streams["obs/agentview_image"].astype(np.float32)
+    with pytest.raises(StoreFormatError, match="images must be uint8"):
+        e.validate()
+    e = make_episode(4, seed=0)
+    e.streams["action"][2, 1] = np.nan
+    with pytest.raises(StoreFormatError, match="step 2 is partly NaN"):
+        e.validate()
