@@ -137,15 +137,16 @@ KILL_SCRIPT = textwrap.dedent(
             real_commit(self, info)
         store_mod.Store._commit = commit
     else:
-        import zarr
-        real_set = zarr.Array.__setitem__
+        from zarr.core.array import AsyncArray
+        real_set = AsyncArray.setitem
         calls = [0]
-        def setitem(self, key, value):
-            calls[0] += 1
-            if st.n_episodes == 2 and calls[0] > 1 and self.ndim == 4:   # mid-way through episode 3's streams
-                os.kill(os.getpid(), signal.SIGKILL)
-            real_set(self, key, value)
-        zarr.Array.__setitem__ = setitem
+        async def setitem(self, selection, value, **kw):
+            if st.n_episodes == 2:          # writing the 3rd episode: die after two of its writes
+                calls[0] += 1
+                if calls[0] == 3:
+                    os.kill(os.getpid(), signal.SIGKILL)
+            return await real_set(self, selection, value, **kw)
+        AsyncArray.setitem = setitem
     with st.operation("test"):
         for i in range(5):
             st.append_episode(make_episode(7, seed=i))

@@ -72,6 +72,7 @@ class Table:
                 data = np.asarray(data, dtype=object)
             self.cols[name] = data
         self._records: list[EpisodeRecord] | None = None
+        self._arrays: dict[str, zarr.Array] = {}
 
     # -- reading ---------------------------------------------------------------------------
     def record(self, i: int) -> EpisodeRecord:
@@ -108,14 +109,19 @@ class Table:
         return json.loads(raw) if raw else None
 
     # -- writing (uncommitted until the store's commit) -------------------------------------
-    def write_row(self, i: int, row: dict[str, Any]) -> None:
-        """Write row ``i`` into every column array (growing them), not yet committed."""
+    def row_writes(self, i: int, row: dict[str, Any]) -> list[tuple[zarr.Array, int, Any]]:
+        """Grow the column arrays to hold row ``i``; return the ``(array, index, value)`` writes
+        the store issues together with the episode's data (not yet committed)."""
+        writes = []
         for name, (dtype, fill) in COLUMNS.items():
-            arr = self.group[name]
+            arr = self._arrays.get(name)
+            if arr is None:
+                arr = self._arrays[name] = self.group[name]
             if arr.shape[0] < i + 1:
                 arr.resize((_capacity(i + 1),))
-            value = row.get(name, fill)
-            arr[i] = _encode(name, value)
+            value = _encode(name, row.get(name, fill))
+            writes.append((arr, i, np.asarray(value, dtype=str) if dtype == "str" else value))
+        return writes
 
     def apply_row(self, i: int, row: dict[str, Any]) -> None:
         """After commit: reflect a written row in memory."""
@@ -146,6 +152,7 @@ class Table:
 
     def truncate(self) -> None:
         """Drop uncommitted rows left by an interrupted writer."""
+        self._arrays.clear()
         for name in COLUMNS:
             arr = self.group[name]
             if arr.shape[0] > self.n:
@@ -153,7 +160,7 @@ class Table:
 
 
 def _capacity(n: int) -> int:
-    return ((n + ROW_CHUNK - 1) // ROW_CHUNK) * ROW_CHUNK if n > 64 else n
+    return ((n + ROW_CHUNK - 1) // ROW_CHUNK) * ROW_CHUNK
 
 
 def _encode(name: str, value: Any) -> Any:

@@ -104,6 +104,8 @@ class Store:
         self.table = Table(root["meta/episodes"], self.info.commit.n_episodes)
         self._hashes: dict[str, int] | None = None
         self._op: ProvenanceRecord | None = None
+        self._arrays: dict[str, zarr.Array] = {}
+        self._clean_from: dict[str, int] = {}  # stream -> first row never written since recovery
         if writable:
             self._recover()
 
@@ -174,6 +176,8 @@ class Store:
         return cls.create(p, **create_kw)
 
     def close(self) -> None:
+        if self.writable and self._lock is not None:
+            self._trim()  # leave arrays exactly as long as the data, for plain-zarr readers
         if self._lock is not None:
             self._lock.release()
             self._lock = None
@@ -184,6 +188,23 @@ class Store:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def _data_array(self, name: str) -> zarr.Array:
+        arr = self._arrays.get(name)
+        if arr is None:
+            arr = self._arrays[name] = self._root[f"data/{name}"]
+        return arr
+
+    def _meta_array(self, name: str) -> zarr.Array:
+        key = f"meta/{name}"
+        arr = self._arrays.get(key)
+        if arr is None:
+            arr = self._arrays[key] = self._root[key]
+        return arr
+
+    def _maybe_dirty(self, name: str, start: int) -> bool:
+        """Could rows from ``start`` on hold leftovers (not fill) of an earlier, undone write?"""
+        return start < self._clean_from.get(name, 0)
 
     def _read_info(self) -> StoreInfo:
         raw = self._root.attrs.get("ldp_data")
@@ -199,8 +220,14 @@ class Store:
 
     def _recover(self) -> None:
         """Drop whatever an interrupted writer left past the commit point."""
+        self._trim()
+        self._apply_pending_journal()
+
+    def _trim(self) -> None:
+        """Shrink every array to the committed counts (drops capacity and uncommitted rows)."""
         n_steps = self.info.commit.n_steps
         data = self._root["data"]
+        self._arrays.clear()
         for name, arr in list(_iter_arrays(data)):
             if name not in self.info.streams:
                 del data[name]
@@ -210,6 +237,12 @@ class Store:
         if ends.shape[0] > self.info.commit.n_episodes:
             ends.resize((self.info.commit.n_episodes,))
         self.table.truncate()
+        # The chunk (or shard) holding the last committed row may still hold bytes of an undone
+        # write past it; rows up to its end are rewritten with fill when an episode lacks them.
+        self._clean_from = {}
+        for name, arr in _iter_arrays(data):
+            block = arr.shards[0] if arr.shards else arr.chunks[0]
+            self._clean_from[name] = -(-n_steps // block) * block
         self._apply_pending_journal()
 
     # -- reading -------------------------------------------------------------------------
@@ -282,7 +315,7 @@ class Store:
         for name in names:
             if name not in self.info.streams:
                 raise StoreError(f"{self.path}: episode {ep_id}: no stream '{name}'")
-            out[name] = self._root[f"data/{name}"][lo:hi]
+            out[name] = self._data_array(name)[lo:hi]
         if rec.actions_stripped and not include_stripped:
             if "action" in out:
                 out["action"] = np.full_like(out["action"], np.nan)
@@ -353,24 +386,24 @@ class Store:
         valid = np.isfinite(action).all(axis=1) if action is not None else np.zeros((n,), dtype=bool)
         streams["action_valid"] = valid
 
-        data = self._root["data"]
         for name, spec in new_specs.items():
             self._create_stream(name, spec, streams[name])
+        writes = []
         for name in self.info.streams.keys() | new_specs.keys():
-            arr = data[name]
+            arr = self._data_array(name)
             if arr.shape[0] < stop:
-                arr.resize((stop, *arr.shape[1:]))
+                arr.resize((_grow(arr.shape[0], stop, arr.chunks[0]), *arr.shape[1:]))
             if name in streams:
-                arr[start:stop] = streams[name]
-            elif arr.shape[0] > start:  # not this episode's stream: make sure old garbage is gone
+                writes.append((arr, slice(start, stop), streams[name]))
+            elif arr.shape[0] > start and self._maybe_dirty(name, start):
                 spec = new_specs.get(name) or self.info.streams[name]
-                arr[start:stop] = np.full((n, *spec.shape), _fill_for(np.dtype(spec.dtype)), dtype=spec.dtype)
-
+                fill = np.full((n, *spec.shape), _fill_for(np.dtype(spec.dtype)), dtype=spec.dtype)
+                writes.append((arr, slice(start, stop), fill))
         i = self.info.commit.n_episodes
-        ends = self._root["meta/episode_ends"]
+        ends = self._meta_array("episode_ends")
         if ends.shape[0] < i + 1:
-            ends.resize((i + 1,))
-        ends[i] = stop
+            ends.resize((_grow(ends.shape[0], i + 1, ends.chunks[0]),))
+        writes.append((ends, i, np.int64(stop)))
         row = {
             "start": start, "length": n, "ingest": self._op.index if self._op else -1,
             "optimal": ep.optimal, "success": ep.success,
@@ -380,7 +413,8 @@ class Store:
             "task": ep.task, "quality": ep.quality or "", "tags": sorted(set(ep.tags)), "splits": {},
             "streams": sorted(ep.streams), "attrs": ep.attrs, "report": ep.report,
         }
-        self.table.write_row(i, row)
+        writes.extend(self.table.row_writes(i, row))
+        write_concurrently(writes)
 
         info = self.info.model_copy(deep=True)
         info.streams.update(new_specs)
@@ -520,6 +554,25 @@ class Store:
 
     def commit_derived_stream(self, name: str) -> None:
         self.add_stream_spec(name, self._pending_derived)
+
+
+def _grow(capacity: int, needed: int, chunk: int) -> int:
+    """New capacity for an array that must hold ``needed`` rows: grow by half, chunk-aligned, so
+    appends resize (a metadata write) rarely. Rows past the committed count are not data."""
+    target = max(needed, int(capacity * 1.5))
+    return -(-target // chunk) * chunk
+
+
+def write_concurrently(writes: list[tuple[zarr.Array, Any, Any]]) -> None:
+    """Issue ``arr[sel] = value`` for every item at once on zarr's event loop."""
+    import asyncio
+
+    from zarr.core.sync import sync
+
+    async def run() -> None:
+        await asyncio.gather(*(arr.async_array.setitem(sel, value) for arr, sel, value in writes))
+
+    sync(run())
 
 
 def _iter_arrays(group: zarr.Group, prefix: str = "") -> Iterator[tuple[str, zarr.Array]]:
