@@ -47,6 +47,7 @@ class CommitState(BaseModel):
     n_episodes: int = 0
     n_steps: int = 0
     revision: int = 0
+    table_rows: int = Field(default=0, description="episode-table rows already in the column arrays")
 
 
 class StoreInfo(BaseModel):
@@ -60,6 +61,10 @@ class StoreInfo(BaseModel):
     tool_version: str
     streams: dict[str, StreamSpec] = Field(default_factory=dict)
     commit: CommitState = Field(default_factory=CommitState)
+    pending_rows: list[dict[str, Any]] = Field(
+        default_factory=list,
+        description="episode-table rows table_rows..n_episodes-1 (small columns), not yet in the column arrays",
+    )
     image_codec: str = "zstd:3"
     frames_per_chunk: int = 1
     steps_per_shard: int = 256

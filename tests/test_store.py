@@ -137,16 +137,16 @@ KILL_SCRIPT = textwrap.dedent(
             real_commit(self, info)
         store_mod.Store._commit = commit
     else:
-        from zarr.core.array import AsyncArray
-        real_set = AsyncArray.setitem
+        from ldp_data.store import _direct
+        real_write = _direct._atomic_write
         calls = [0]
-        async def setitem(self, selection, value, **kw):
-            if st.n_episodes == 2:          # writing the 3rd episode: die after two of its writes
+        def atomic_write(path, parts):
+            if st.n_episodes == 2:          # writing the 3rd episode: die after two of its files
                 calls[0] += 1
                 if calls[0] == 3:
                     os.kill(os.getpid(), signal.SIGKILL)
-            return await real_set(self, selection, value, **kw)
-        AsyncArray.setitem = setitem
+            real_write(path, parts)
+        _direct._atomic_write = atomic_write
     with st.operation("test"):
         for i in range(5):
             st.append_episode(make_episode(7, seed=i))
@@ -247,3 +247,34 @@ def test_episode_validation_messages() -> None:
     e.streams["action"][2, 1] = np.nan
     with pytest.raises(StoreFormatError, match="step 2 is partly NaN"):
         e.validate()
+
+
+@pytest.mark.parametrize("fpc,shard", [(1, 8), (4, 8), (3, 9)])
+def test_image_fast_path_is_plain_zarr(store_path: Path, fpc: int, shard: int) -> None:
+    """Frames appended by the store's direct shard writer read back identically through
+    zarr-python itself, including action-free / image-less episodes (fill) and odd lengths."""
+    import zarr
+
+    from ldp_data.store._direct import supported as fast_path_supported
+
+    eps = [make_episode(n, seed=i) for i, n in enumerate((5, 1, 13, 7))]
+    no_image = Episode(streams={"obs/robot0_eef_pos": np.ones((6, 3), np.float32)}, source_kind="t",
+                       source_uri="m", source_key="noimg")
+    with Store.create(store_path, frames_per_chunk=fpc, steps_per_shard=shard) as st, st.operation("t"):
+        for e in eps[:2]:
+            st.append_episode(e)
+        st.append_episode(no_image)
+    with Store.open(store_path, mode="a") as st, st.operation("t"):  # reopen: continue a partly filled shard
+        assert fast_path_supported(st.array("obs/agentview_image"), store_path)
+        for e in eps[2:]:
+            st.append_episode(e)
+    want = np.concatenate([eps[0].streams["obs/agentview_image"], eps[1].streams["obs/agentview_image"],
+                           np.zeros((6, 16, 16, 3), np.uint8), eps[2].streams["obs/agentview_image"],
+                           eps[3].streams["obs/agentview_image"]])
+    plain = zarr.open_array(str(store_path / "data" / "obs" / "agentview_image"), mode="r")
+    assert plain.shape == want.shape
+    np.testing.assert_array_equal(plain[:], want)
+    st = Store.open(store_path)
+    for i in np.random.default_rng(0).permutation(len(want)):
+        np.testing.assert_array_equal(st.read_frame("obs/agentview_image", int(i)), want[i])
+    np.testing.assert_array_equal(st.read_episode(3)["obs/agentview_image"], eps[2].streams["obs/agentview_image"])

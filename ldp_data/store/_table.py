@@ -16,6 +16,11 @@ import zarr
 from ldp_data.models import EpisodeRecord
 
 ROW_CHUNK = 1024
+BIG_COLUMNS = {"attrs": 16, "report": 16}  # large JSON values: small chunks keep appends O(1)
+
+
+def chunk_rows(name: str) -> int:
+    return BIG_COLUMNS.get(name, ROW_CHUNK)
 
 # column -> (numpy dtype or "str", fill)
 COLUMNS: dict[str, tuple[Any, Any]] = {
@@ -53,7 +58,7 @@ def _tri_out(v: int) -> bool | None:
 def create_columns(group: zarr.Group) -> None:
     for name, (dtype, fill) in COLUMNS.items():
         if dtype == "str":
-            group.create_array(name, shape=(0,), dtype=str, chunks=(ROW_CHUNK,), fill_value="")
+            group.create_array(name, shape=(0,), dtype=str, chunks=(chunk_rows(name),), fill_value="")
         else:
             group.create_array(name, shape=(0,), dtype=dtype, chunks=(ROW_CHUNK,), fill_value=fill)
 
@@ -61,15 +66,21 @@ def create_columns(group: zarr.Group) -> None:
 class Table:
     """In-memory copy of the committed columns plus write-through helpers."""
 
-    def __init__(self, group: zarr.Group, n: int) -> None:
+    def __init__(self, group: zarr.Group, n: int, pending: list[dict[str, Any]] | None = None) -> None:
+        """Load rows ``[0, n)``: the first ``n - len(pending)`` from the column arrays, the rest
+        (small columns only; big ones are always in the arrays) from the commit record."""
         self.group = group
+        pending = pending or []
+        flushed = n - len(pending)
         self.n = n
         self.cols: dict[str, np.ndarray] = {}
         for name in COLUMNS:
             arr = group[name]
-            data = arr[:n] if n else np.zeros((0,), dtype=object if COLUMNS[name][0] == "str" else COLUMNS[name][0])
-            if COLUMNS[name][0] == "str":
-                data = np.asarray(data, dtype=object)
+            upto = n if name in BIG_COLUMNS else flushed
+            dtype = object if COLUMNS[name][0] == "str" else COLUMNS[name][0]
+            data = np.asarray(arr[:upto], dtype=dtype) if upto else np.zeros((0,), dtype=dtype)
+            if name not in BIG_COLUMNS and pending:
+                data = np.concatenate([data, np.asarray([row[name] for row in pending], dtype=dtype)])
             self.cols[name] = data
         self._records: list[EpisodeRecord] | None = None
         self._arrays: dict[str, zarr.Array] = {}
@@ -109,18 +120,44 @@ class Table:
         return json.loads(raw) if raw else None
 
     # -- writing (uncommitted until the store's commit) -------------------------------------
-    def row_writes(self, i: int, row: dict[str, Any]) -> list[tuple[zarr.Array, int, Any]]:
-        """Grow the column arrays to hold row ``i``; return the ``(array, index, value)`` writes
-        the store issues together with the episode's data (not yet committed)."""
+    def _array(self, name: str) -> zarr.Array:
+        arr = self._arrays.get(name)
+        if arr is None:
+            arr = self._arrays[name] = self.group[name]
+        return arr
+
+    @staticmethod
+    def encode_row(row: dict[str, Any]) -> dict[str, Any]:
+        """The small columns of ``row`` as JSON-able values (for the commit record)."""
+        out = {}
+        for name in COLUMNS:
+            if name in BIG_COLUMNS:
+                continue
+            v = _encode(name, row.get(name, COLUMNS[name][1]))
+            out[name] = v.item() if isinstance(v, np.generic) else v
+        return out
+
+    def big_writes(self, i: int, row: dict[str, Any]) -> list[tuple[zarr.Array, int, Any]]:
+        """Writes of row ``i``'s big columns, issued with the episode's data."""
         writes = []
-        for name, (dtype, fill) in COLUMNS.items():
-            arr = self._arrays.get(name)
-            if arr is None:
-                arr = self._arrays[name] = self.group[name]
+        for name in BIG_COLUMNS:
+            arr = self._array(name)
             if arr.shape[0] < i + 1:
                 arr.resize((_capacity(i + 1),))
-            value = _encode(name, row.get(name, fill))
-            writes.append((arr, i, np.asarray(value, dtype=str) if dtype == "str" else value))
+            writes.append((arr, i, np.asarray(_encode(name, row.get(name, COLUMNS[name][1])), dtype=str)))
+        return writes
+
+    def flush_writes(self, lo: int, hi: int) -> list[tuple[zarr.Array, slice, Any]]:
+        """Writes that put in-memory rows ``[lo, hi)`` of the small columns into the arrays."""
+        writes = []
+        for name, (dtype, _) in COLUMNS.items():
+            if name in BIG_COLUMNS or hi <= lo:
+                continue
+            arr = self._array(name)
+            if arr.shape[0] < hi:
+                arr.resize((_capacity(hi),))
+            vals = self.cols[name][lo:hi]
+            writes.append((arr, slice(lo, hi), np.asarray(vals, dtype=str if dtype == "str" else dtype)))
         return writes
 
     def apply_row(self, i: int, row: dict[str, Any]) -> None:
@@ -142,8 +179,9 @@ class Table:
         for i, v in zip(ids.tolist(), values, strict=True):
             col[i] = _encode(name, v)
         # write whole touched chunks at once: one read-modify-write per chunk
-        for c in sorted({i // ROW_CHUNK for i in ids.tolist()}):
-            lo, hi = c * ROW_CHUNK, min((c + 1) * ROW_CHUNK, self.n)
+        rows = chunk_rows(name)
+        for c in sorted({i // rows for i in ids.tolist()}):
+            lo, hi = c * rows, min((c + 1) * rows, self.n)
             if COLUMNS[name][0] == "str":
                 arr[lo:hi] = np.asarray(col[lo:hi], dtype=str)
             else:
@@ -161,6 +199,9 @@ class Table:
 
 def _capacity(n: int) -> int:
     return ((n + ROW_CHUNK - 1) // ROW_CHUNK) * ROW_CHUNK
+
+
+FLUSH_EVERY = 64  # pending rows kept in the commit record before the columns are written
 
 
 def _encode(name: str, value: Any) -> Any:

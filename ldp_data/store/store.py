@@ -39,8 +39,9 @@ from ldp_data.errors import (
     StoreFormatError,
 )
 from ldp_data.models import SCHEMA_VERSION, CommitState, EpisodeRecord, ProvenanceRecord, StoreInfo, StreamSpec
+from ldp_data.store._direct import DirectAppender, DirectReader, supported
 from ldp_data.store._lock import WriterLock
-from ldp_data.store._table import Table, create_columns
+from ldp_data.store._table import FLUSH_EVERY, Table, create_columns
 from ldp_data.store.query import Query, as_query
 
 MANAGED_STREAMS = ("action_valid",)
@@ -60,6 +61,13 @@ def make_codec(spec: str) -> Any:
     if name.startswith("blosc-"):
         return BloscCodec(cname=name[6:], clevel=level, shuffle="noshuffle")
     raise StoreError(f"unknown codec '{spec}' (use zstd:N, blosc-lz4:N or blosc-zstd:N)")
+
+
+def lowdim_chunk_rows(spec: StreamSpec) -> int:
+    """Rows per chunk for a non-image stream: about 64 KB raw, between 256 and 4096 rows, so
+    the read-modify-write of the last chunk on every append stays small."""
+    row = np.dtype(spec.dtype).itemsize * int(np.prod(spec.shape or [1]))
+    return int(min(LOWDIM_CHUNK, max(256, 65536 // max(row, 1))))
 
 
 def _fill_for(dtype: np.dtype) -> Any:
@@ -101,11 +109,14 @@ class Store:
         self.writable = writable
         self._lock = lock
         self.info = self._read_info()
-        self.table = Table(root["meta/episodes"], self.info.commit.n_episodes)
+        self.table = Table(root["meta/episodes"], self.info.commit.n_episodes, self.info.pending_rows)
         self._hashes: dict[str, int] | None = None
         self._op: ProvenanceRecord | None = None
         self._arrays: dict[str, zarr.Array] = {}
         self._clean_from: dict[str, int] = {}  # stream -> first row never written since recovery
+        self._local_root = None if "://" in path else Path(path)
+        self._appenders: dict[str, DirectAppender | None] = {}
+        self._readers: dict[str, DirectReader | None] = {}
         if writable:
             self._recover()
 
@@ -177,6 +188,7 @@ class Store:
 
     def close(self) -> None:
         if self.writable and self._lock is not None:
+            self.flush_table()
             self._trim()  # leave arrays exactly as long as the data, for plain-zarr readers
         if self._lock is not None:
             self._lock.release()
@@ -201,6 +213,29 @@ class Store:
         if arr is None:
             arr = self._arrays[key] = self._root[key]
         return arr
+
+    def _reader(self, name: str) -> DirectReader | None:
+        if name not in self._readers:
+            arr = self._data_array(name)
+            ok = self._local_root is not None and supported(arr, self._local_root)
+            self._readers[name] = DirectReader(arr, self._local_root) if ok and self._local_root else None
+        return self._readers[name]
+
+    def _appender(self, key: str, arr: zarr.Array) -> DirectAppender | None:
+        if key not in self._appenders:
+            ok = self._local_root is not None and supported(arr, self._local_root)
+            end = self.info.commit.n_episodes if key == "meta/episode_ends" else self.info.commit.n_steps
+            self._appenders[key] = DirectAppender(arr, self._local_root, end) if ok and self._local_root else None
+        return self._appenders[key]
+
+    def read_frame(self, stream: str, step: int) -> np.ndarray:
+        """One step of one stream by global step index (fast for images): for samplers."""
+        if not 0 <= step < self.n_steps:
+            raise StoreError(f"{self.path}: step {step} outside [0, {self.n_steps})")
+        if stream not in self.info.streams:
+            self.array(stream)  # raises a clear error naming the streams there are
+        reader = self._reader(stream)
+        return reader.row(step) if reader is not None else self._data_array(stream)[step]
 
     def _maybe_dirty(self, name: str, start: int) -> bool:
         """Could rows from ``start`` on hold leftovers (not fill) of an earlier, undone write?"""
@@ -228,6 +263,8 @@ class Store:
         n_steps = self.info.commit.n_steps
         data = self._root["data"]
         self._arrays.clear()
+        self._appenders.clear()
+        self._readers.clear()
         for name, arr in list(_iter_arrays(data)):
             if name not in self.info.streams:
                 del data[name]
@@ -315,7 +352,8 @@ class Store:
         for name in names:
             if name not in self.info.streams:
                 raise StoreError(f"{self.path}: episode {ep_id}: no stream '{name}'")
-            out[name] = self._data_array(name)[lo:hi]
+            reader = self._reader(name)
+            out[name] = reader.rows(lo, hi) if reader is not None else self._data_array(name)[lo:hi]
         if rec.actions_stripped and not include_stripped:
             if "action" in out:
                 out["action"] = np.full_like(out["action"], np.nan)
@@ -388,22 +426,45 @@ class Store:
 
         for name, spec in new_specs.items():
             self._create_stream(name, spec, streams[name])
+        try:
+            self._write_rows(ep, streams, new_specs, start, stop, digest, valid)
+        except BaseException:
+            self._arrays.clear()  # in-memory append state may be ahead of the disk: rebuild it
+            self._appenders.clear()
+            self._readers.clear()
+            raise
+        return AppendResult(id=self.info.commit.n_episodes - 1, duplicate=False)
+
+    def _write_rows(self, ep: Episode, streams: dict[str, np.ndarray], new_specs: dict[str, StreamSpec],
+                    start: int, stop: int, digest: str, valid: np.ndarray) -> None:
+        n = stop - start
         writes = []
-        for name in self.info.streams.keys() | new_specs.keys():
+        all_specs = {**self.info.streams, **new_specs}
+        for name in all_specs:
             arr = self._data_array(name)
             if arr.shape[0] < stop:
-                arr.resize((_grow(arr.shape[0], stop, arr.chunks[0]), *arr.shape[1:]))
+                block = arr.shards[0] if arr.shards else arr.chunks[0]
+                arr.resize((_grow(arr.shape[0], stop, block), *arr.shape[1:]))
+            appender = self._appender(name, arr)
+            if appender is not None:
+                appender.append(streams.get(name), n)
+                self._readers.pop(name, None)
+                continue
             if name in streams:
                 writes.append((arr, slice(start, stop), streams[name]))
             elif arr.shape[0] > start and self._maybe_dirty(name, start):
-                spec = new_specs.get(name) or self.info.streams[name]
+                spec = all_specs[name]
                 fill = np.full((n, *spec.shape), _fill_for(np.dtype(spec.dtype)), dtype=spec.dtype)
                 writes.append((arr, slice(start, stop), fill))
         i = self.info.commit.n_episodes
         ends = self._meta_array("episode_ends")
         if ends.shape[0] < i + 1:
             ends.resize((_grow(ends.shape[0], i + 1, ends.chunks[0]),))
-        writes.append((ends, i, np.int64(stop)))
+        ends_app = self._appender("meta/episode_ends", ends)
+        if ends_app is not None:
+            ends_app.append(np.array([stop], dtype=np.int64), 1)
+        else:
+            writes.append((ends, i, np.int64(stop)))
         row = {
             "start": start, "length": n, "ingest": self._op.index if self._op else -1,
             "optimal": ep.optimal, "success": ep.success,
@@ -413,17 +474,38 @@ class Store:
             "task": ep.task, "quality": ep.quality or "", "tags": sorted(set(ep.tags)), "splits": {},
             "streams": sorted(ep.streams), "attrs": ep.attrs, "report": ep.report,
         }
-        writes.extend(self.table.row_writes(i, row))
-        write_concurrently(writes)
-
+        writes.extend(self.table.big_writes(i, row))
         info = self.info.model_copy(deep=True)
         info.streams.update(new_specs)
-        info.commit = CommitState(n_episodes=i + 1, n_steps=stop, revision=info.commit.revision + 1)
-        self._commit(info)
+        info.pending_rows.append(Table.encode_row(row))
         self.table.apply_row(i, row)
+        table_rows = info.commit.table_rows
+        if len(info.pending_rows) >= FLUSH_EVERY:
+            writes.extend(self.table.flush_writes(table_rows, i + 1))
+            info.pending_rows = []
+            table_rows = i + 1
+        try:
+            write_concurrently(writes)
+        except BaseException:
+            self.table = Table(self._root["meta/episodes"], self.info.commit.n_episodes, self.info.pending_rows)
+            raise
+        info.commit = CommitState(n_episodes=i + 1, n_steps=stop, revision=info.commit.revision + 1,
+                                  table_rows=table_rows)
+        self._commit(info)
         if self._hashes is not None:
             self._hashes[digest] = i
-        return AppendResult(id=i, duplicate=False)
+
+    def flush_table(self) -> None:
+        """Move pending episode-table rows from the commit record into the column arrays."""
+        self._check_writable()
+        if not self.info.pending_rows:
+            return
+        write_concurrently(self.table.flush_writes(self.info.commit.table_rows, self.n_episodes))
+        info = self.info.model_copy(deep=True)
+        info.pending_rows = []
+        info.commit.table_rows = self.n_episodes
+        info.commit.revision += 1
+        self._commit(info)
 
     def snapshot(self) -> StoreInfo:
         """The current commit state, for :meth:`rollback`."""
@@ -435,7 +517,7 @@ class Store:
         if to.commit.n_episodes > self.n_episodes:
             raise StoreError("rollback target is newer than the store")
         self._commit(to.model_copy(deep=True))
-        self.table = Table(self._root["meta/episodes"], to.commit.n_episodes)
+        self.table = Table(self._root["meta/episodes"], to.commit.n_episodes, to.pending_rows)
         self._hashes = None
         self._recover()
 
@@ -461,9 +543,11 @@ class Store:
                     rate_hz=info.rate_hz if info else None, source=info.source if info else None,
                     resize=info.resize if info else None,
                     codec=self.info.image_codec if kind == "image" else "zstd:3",
-                    frames_per_chunk=self.info.frames_per_chunk if kind == "image" else LOWDIM_CHUNK,
+                    frames_per_chunk=self.info.frames_per_chunk if kind == "image" else 0,
                     steps_per_shard=self.info.steps_per_shard if kind == "image" else None,
                 )
+                if kind != "image":
+                    new[name].frames_per_chunk = lowdim_chunk_rows(new[name])
                 continue
             if per_step != spec.shape:
                 hint = " (resize images on ingest, e.g. --image-size)" if spec.kind == "image" else ""
@@ -489,7 +573,7 @@ class Store:
             data.create_array(name, shape=shape, dtype=spec.dtype, chunks=chunks, shards=shards,
                               compressors=codec, fill_value=fill)
         else:
-            chunks = (LOWDIM_CHUNK, *spec.shape)
+            chunks = (lowdim_chunk_rows(spec), *spec.shape)
             data.create_array(name, shape=shape, dtype=spec.dtype, chunks=chunks, compressors=codec,
                               fill_value=fill)
 
@@ -499,6 +583,7 @@ class Store:
         self._check_writable()
         if not changes:
             return
+        self.flush_table()  # the journal edits the column arrays: they must hold every row
         journal = {col: [ids.tolist(), vals] for col, (ids, vals) in changes.items()}
         meta = self._root["meta"]
         meta.attrs["pending_update"] = json.loads(json.dumps(journal, default=str))

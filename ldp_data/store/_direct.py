@@ -1,0 +1,290 @@
+"""Direct appending and reading of the store's arrays, in zarr v3's own on-disk format.
+
+Every stream is an ordinary zarr v3 array — images ``sharding_indexed`` with inner chunks of
+``frames_per_chunk`` frames (``bytes`` + ``zstd`` inside, index at the end with ``crc32c``),
+other streams plain chunks with ``bytes`` + ``zstd`` — and zarr-python reads them as any other
+array. Going through zarr's general codec pipeline costs a few milliseconds per write and about
+a millisecond per inner chunk, which would dominate both appending (every episode touches every
+stream's last chunk) and random access (one frame per sample). This module writes and reads the
+same bytes directly: an appender keeps the open chunk (or shard) of its array in memory, so each
+chunk is compressed once per append and written with one atomic file replace; a reader keeps
+shard indexes cached and fetches one inner chunk with one ``pread``.
+
+Only local stores whose arrays have exactly these codec chains take this path
+(:func:`supported`); anything else goes through zarr.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from pathlib import Path
+
+import google_crc32c
+import numpy as np
+import zarr
+import zstandard
+from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
+
+EMPTY = np.uint64(2**64 - 1)
+
+
+def _bytes_ok(codec: object) -> bool:
+    return isinstance(codec, BytesCodec) and (codec.endian is None or codec.endian.value == "little")
+
+
+def _zstd_ok(codec: object) -> bool:
+    return isinstance(codec, ZstdCodec) and not codec.checksum
+
+
+def supported(arr: zarr.Array, local_root: Path | None) -> bool:
+    """True when ``arr`` is local and stored with a codec chain this module reads and writes."""
+    if local_root is None or arr.metadata.chunk_key_encoding.name != "default":  # type: ignore[union-attr]
+        return False
+    if arr.dtype.kind not in "biuf" or arr.dtype.byteorder == ">":
+        return False
+    codecs = list(arr.metadata.codecs)  # type: ignore[union-attr]
+    if len(codecs) == 2:
+        return _bytes_ok(codecs[0]) and _zstd_ok(codecs[1]) and tuple(arr.chunks[1:]) == tuple(arr.shape[1:])
+    if len(codecs) == 1 and isinstance(codecs[0], ShardingCodec):
+        sc = codecs[0]
+        inner, index = list(sc.codecs), list(sc.index_codecs)
+        return (sc.index_location.value == "end" and len(inner) == 2 and _bytes_ok(inner[0]) and _zstd_ok(inner[1])
+                and len(index) == 2 and _bytes_ok(index[0]) and isinstance(index[1], Crc32cCodec)
+                and tuple(sc.chunk_shape[1:]) == tuple(arr.shape[1:]))
+    return False
+
+
+class _Layout:
+    """Where an array's chunks live and how one is encoded."""
+
+    def __init__(self, arr: zarr.Array, local_root: Path) -> None:
+        codecs = list(arr.metadata.codecs)  # type: ignore[union-attr]
+        self.sharded = isinstance(codecs[0], ShardingCodec)
+        if self.sharded:
+            sc = codecs[0]
+            self.rows_per_chunk = int(sc.chunk_shape[0])
+            self.rows_per_file = int(arr.shards[0])  # type: ignore[index]
+            level = int(sc.codecs[1].level)  # type: ignore[attr-defined]
+        else:
+            self.rows_per_chunk = self.rows_per_file = int(arr.chunks[0])
+            level = int(codecs[1].level)  # type: ignore[attr-defined]
+        self.chunks_per_file = self.rows_per_file // self.rows_per_chunk
+        self.row_shape = tuple(arr.shape[1:])
+        self.dtype = np.dtype(arr.dtype).newbyteorder("<")
+        self.fill = np.asarray(arr.fill_value, dtype=self.dtype)
+        self.chunk_nbytes = self.rows_per_chunk * int(np.prod(self.row_shape, dtype=np.int64)) * self.dtype.itemsize
+        self.dir = local_root / arr.path
+        self._sep = arr.metadata.chunk_key_encoding.separator  # type: ignore[union-attr]
+        self._ndim = arr.ndim
+        self._cctx = zstandard.ZstdCompressor(level=level)  # standard zstd frames, as zarr's codec writes
+        self._dctx = zstandard.ZstdDecompressor()
+
+    def file_for(self, k: int) -> Path:
+        return self.dir / self._sep.join(["c", str(k)] + ["0"] * (self._ndim - 1))
+
+    def encode(self, rows: np.ndarray) -> bytes:
+        return self._cctx.compress(np.ascontiguousarray(rows, dtype=self.dtype).data)
+
+    def decode(self, data: bytes) -> np.ndarray:
+        raw = self._dctx.decompress(data, max_output_size=self.chunk_nbytes)
+        return np.frombuffer(raw, dtype=self.dtype).reshape((self.rows_per_chunk, *self.row_shape))
+
+    def empty_chunk(self) -> np.ndarray:
+        return np.full((self.rows_per_chunk, *self.row_shape), self.fill, dtype=self.dtype)
+
+
+def _parse_index(blob: bytes, n_chunks: int, path: Path) -> np.ndarray:
+    n = n_chunks * 16
+    if len(blob) < n + 4:
+        raise OSError(f"{path}: shard shorter than its index")
+    idx_bytes = blob[-(n + 4) : -4]
+    if np.uint32(google_crc32c.value(idx_bytes)).tobytes() != blob[-4:]:
+        raise OSError(f"{path}: shard index checksum mismatch")
+    return np.frombuffer(idx_bytes, dtype="<u8").reshape(n_chunks, 2)
+
+
+def _atomic_write(path: Path, parts: list[bytes]) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        fh = open(tmp, "wb")  # noqa: SIM115 - the parent may not exist yet
+    except FileNotFoundError:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(tmp, "wb")  # noqa: SIM115
+    with fh:
+        fh.write(b"".join(parts))
+    os.replace(tmp, path)
+
+
+class DirectReader:
+    """Random access to rows of one local array (images: one ``pread`` per frame)."""
+
+    def __init__(self, arr: zarr.Array, local_root: Path, cache_files: int = 64) -> None:
+        self.lay = _Layout(arr, local_root)
+        self._files: OrderedDict[int, tuple[int, np.ndarray | None]] = OrderedDict()  # file -> (fd, index)
+        self._cache_files = cache_files
+        self._last: tuple[int, np.ndarray] | None = None  # (chunk number, decoded rows)
+
+    def close(self) -> None:
+        for fd, _ in self._files.values():
+            os.close(fd)
+        self._files.clear()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+    def _file(self, k: int) -> tuple[int, np.ndarray | None] | None:
+        hit = self._files.get(k)
+        if hit is not None:
+            self._files.move_to_end(k)
+            return hit
+        path = self.lay.file_for(k)
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except FileNotFoundError:
+            return None
+        index = None
+        if self.lay.sharded:
+            n = self.lay.chunks_per_file * 16 + 4
+            size = os.fstat(fd).st_size
+            index = _parse_index(os.pread(fd, n, max(size - n, 0)), self.lay.chunks_per_file, path)
+        self._files[k] = (fd, index)
+        if len(self._files) > self._cache_files:
+            _, (old_fd, _) = self._files.popitem(last=False)
+            os.close(old_fd)
+        return fd, index
+
+    def _chunk(self, c: int) -> np.ndarray | None:
+        if self._last is not None and self._last[0] == c:
+            return self._last[1]
+        lay = self.lay
+        entry = self._file(c // lay.chunks_per_file)
+        if entry is None:
+            return None
+        fd, index = entry
+        if index is None:
+            data = os.pread(fd, os.fstat(fd).st_size, 0)
+        else:
+            off, nbytes = index[c % lay.chunks_per_file]
+            if off == EMPTY:
+                return None
+            data = os.pread(fd, int(nbytes), int(off))
+        rows = lay.decode(data)
+        self._last = (c, rows)
+        return rows
+
+    def row(self, i: int) -> np.ndarray:
+        rows = self._chunk(i // self.lay.rows_per_chunk)
+        if rows is None:
+            return np.full(self.lay.row_shape, self.lay.fill, dtype=self.lay.dtype)
+        return rows[i % self.lay.rows_per_chunk].copy()
+
+    def rows(self, lo: int, hi: int) -> np.ndarray:
+        lay = self.lay
+        out = np.empty((hi - lo, *lay.row_shape), dtype=lay.dtype)
+        r = lay.rows_per_chunk
+        c = lo // r
+        while c * r < hi:
+            chunk = self._chunk(c)
+            a, b = max(lo, c * r), min(hi, (c + 1) * r)
+            out[a - lo : b - lo] = chunk[a - c * r : b - c * r] if chunk is not None else lay.fill
+            c += 1
+        return out
+
+
+class DirectAppender:
+    """Appends rows at the end of a local array, replacing whole chunk / shard files atomically.
+
+    The chunk (or shard) holding the current end stays in memory — a shard as its encoded inner
+    chunks, a partly filled chunk as raw rows — so nothing is decoded again and each inner chunk
+    is compressed once when it fills up (and once per append while it is partly filled). The
+    caller grows the array's shape (metadata) before appending past it.
+    """
+
+    def __init__(self, arr: zarr.Array, local_root: Path, end: int) -> None:
+        self.lay = _Layout(arr, local_root)
+        self.end = end
+        self._file_no = end // self.lay.rows_per_file
+        self._encoded: dict[int, bytes] = {}  # chunk index within the open file -> bytes
+        self._partial: np.ndarray | None = None  # raw rows [chunk start, end) of a partly filled chunk
+        if end % self.lay.rows_per_file:
+            self._load_open_file()
+
+    def _load_open_file(self) -> None:
+        lay = self.lay
+        path = lay.file_for(self._file_no)
+        if not path.exists():
+            rem = self.end % lay.rows_per_chunk
+            self._partial = lay.empty_chunk()[:rem].copy() if rem else None
+            return
+        blob = path.read_bytes()
+        base = self._file_no * lay.rows_per_file
+        full = (self.end - base) // lay.rows_per_chunk
+        rem = self.end % lay.rows_per_chunk
+        if lay.sharded:
+            index = _parse_index(blob, lay.chunks_per_file, path)
+            for j in range(full + (1 if rem else 0)):
+                off, nbytes = index[j]
+                if off == EMPTY:
+                    continue
+                data = blob[int(off) : int(off + nbytes)]
+                if j < full:
+                    self._encoded[j] = data
+                else:
+                    self._partial = lay.decode(data)[:rem].copy()
+            if rem and self._partial is None:
+                self._partial = lay.empty_chunk()[:rem].copy()
+        else:
+            self._partial = lay.decode(blob)[:rem].copy() if rem else None
+
+    def append(self, rows: np.ndarray | None, n: int) -> None:
+        """Append ``n`` rows (``rows`` of shape (n, *row)); ``None`` appends fill values."""
+        lay = self.lay
+        r = lay.rows_per_chunk
+        if rows is not None:
+            rows = np.asarray(rows, dtype=lay.dtype)
+        pos = 0
+        while pos < n:
+            have = self._partial.shape[0] if self._partial is not None else 0
+            take = min(r - have, n - pos)
+            new = rows[pos : pos + take] if rows is not None else np.broadcast_to(lay.fill, (take, *lay.row_shape))
+            block = np.concatenate([self._partial, new]) if self._partial is not None else new
+            c = self.end // r  # global chunk number being filled
+            j = c % lay.chunks_per_file
+            if block.shape[0] == r:
+                self._encoded[j] = lay.encode(block)
+                self._partial = None
+            else:
+                padded = lay.empty_chunk()
+                padded[: block.shape[0]] = block
+                self._encoded[j] = lay.encode(padded)
+                self._partial = np.array(block)
+            self.end += take
+            pos += take
+            if self.end % lay.rows_per_file == 0:
+                self._flush()
+                self._encoded = {}
+                self._file_no += 1
+        if self.end % lay.rows_per_file:
+            self._flush()
+
+    def _flush(self) -> None:
+        lay = self.lay
+        path = lay.file_for(self._file_no)
+        if not lay.sharded:
+            _atomic_write(path, [self._encoded[0]])
+            return
+        index = np.full((lay.chunks_per_file, 2), EMPTY, dtype="<u8")
+        parts = []
+        off = 0
+        for j in sorted(self._encoded):
+            data = self._encoded[j]
+            index[j] = (off, len(data))
+            parts.append(data)
+            off += len(data)
+        idx = index.tobytes()
+        parts += [idx, np.uint32(google_crc32c.value(idx)).tobytes()]
+        _atomic_write(path, parts)
