@@ -21,7 +21,7 @@ import contextlib
 import json
 import time
 import traceback
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -618,9 +618,13 @@ class Store:
         info.commit.revision += 1
         self._commit(info)
 
-    def create_derived_stream(self, name: str, shape: Sequence[int], dtype: str,
-                              derived_from: dict[str, Any], kind: str = "latent") -> zarr.Array:
-        """Create (replacing any old one) ``data/<name>`` sized to every committed step."""
+    def write_derived_stream(
+        self, name: str, shape: Sequence[int], dtype: str, derived_from: dict[str, Any],
+        blocks: Iterable[tuple[int, np.ndarray]], *, kind: str = "latent",
+    ) -> StreamSpec:
+        """(Re)write ``data/<name>`` for every committed step from ``(start_step, rows)`` blocks,
+        then register its spec (with ``derived_from``, e.g. the VAE checkpoint's hash). Steps no
+        block covers read as fill (NaN). The old stream, if any, is dropped first."""
         self._check_writable()
         data = self._root["data"]
         if name in self.info.streams:
@@ -629,16 +633,19 @@ class Store:
             self._commit(info)
         with contextlib.suppress(KeyError):
             del data[name]
-        n = self.n_steps
-        arr = data.create_array(name, shape=(n, *shape), dtype=dtype, chunks=(LOWDIM_CHUNK, *shape),
-                                compressors=make_codec("zstd:3"), fill_value=_fill_for(np.dtype(dtype)))
-        self._pending_derived = StreamSpec(dtype=dtype, shape=list(shape), kind=kind,  # type: ignore[arg-type]
-                                           codec="zstd:3", frames_per_chunk=LOWDIM_CHUNK,
-                                           derived_from=derived_from)
-        return arr
-
-    def commit_derived_stream(self, name: str) -> None:
-        self.add_stream_spec(name, self._pending_derived)
+        self._arrays.pop(name, None)
+        self._appenders.pop(name, None)
+        self._readers.pop(name, None)
+        spec = StreamSpec(dtype=np.dtype(dtype).name, shape=list(shape), kind=kind,  # type: ignore[arg-type]
+                          codec="zstd:3", frames_per_chunk=0, derived_from=derived_from)
+        spec.frames_per_chunk = lowdim_chunk_rows(spec)
+        arr = data.create_array(name, shape=(self.n_steps, *shape), dtype=spec.dtype,
+                                chunks=(spec.frames_per_chunk, *shape), compressors=make_codec("zstd:3"),
+                                fill_value=_fill_for(np.dtype(dtype)))
+        for lo, rows in blocks:
+            arr[lo : lo + len(rows)] = rows
+        self.add_stream_spec(name, spec)
+        return spec
 
 
 def _grow(capacity: int, needed: int, chunk: int) -> int:

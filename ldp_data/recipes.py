@@ -1,0 +1,245 @@
+"""Recipes: which episodes feed which LDP model, how they are mixed, and how training runs.
+
+A recipe is YAML validated by :class:`Recipe` (JSON Schema: ``schemas/recipe.schema.json``).
+Selections are queries over the episode table (``ldp_data.store.query``) intersected with parts
+of a named split. Defaults follow the paper:
+
+* VAE — every image of the split (expert, action-free and suboptimal alike);
+* planner — optimal episodes, with or without actions (``include_suboptimal`` feeds every
+  observation stream as an ablation);
+* IDM — action-labelled episodes, optimal and suboptimal mixed at ``optimal_fraction`` (0.5),
+  exact in every batch (``mix: exact``) or per sample as the original code did (``bernoulli``).
+
+:func:`resolve` checks a recipe against a store before anything trains and returns the episode
+ids of each role; every impossible request fails with a message naming the recipe field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from ldp_data.errors import ConfigError
+from ldp_data.models import EpisodeRecord
+from ldp_data.store import Store
+from ldp_data.store.query import as_query
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Selection(_Strict):
+    """Episodes for one model: ``where`` (a query) and, when the recipe names a split, the
+    split ``parts`` to draw from (null: every episode in the split)."""
+
+    where: str = ""
+    parts: list[str] | None = None
+
+
+class IdmSelection(Selection):
+    where: str = "has_actions=true"
+    optimal_fraction: float = Field(0.5, ge=0.0, le=1.0, description="share of optimal transitions per batch")
+    mix: Literal["exact", "bernoulli"] = Field(
+        "exact", description="exact: fixed count per batch; bernoulli: per-sample draw (the original code)")
+
+
+class PlannerSelection(Selection):
+    where: str = "optimal=true"
+    include_suboptimal: bool = Field(False, description="ablation: plan on every observation stream")
+
+
+class DataConfig(_Strict):
+    image_key: str = "obs/agentview_image"
+    proprio_keys: list[str] = Field(
+        default_factory=lambda: ["obs/robot0_eef_pos", "obs/robot0_eef_quat", "obs/robot0_gripper_qpos"])
+    image_size: int = Field(64, ge=8)
+
+
+class Horizons(_Strict):
+    window: int = Field(9, ge=2, description="current + planned states (H_p = window - 1)")
+    action: int = Field(4, ge=1, description="actions executed per plan (H_a)")
+
+    @model_validator(mode="after")
+    def _check(self) -> Horizons:
+        if self.action > self.window - 1:
+            raise ValueError(f"horizons.action ({self.action}) must be <= horizons.window - 1 ({self.window - 1})")
+        if (self.window - 1) % 4:
+            raise ValueError(f"horizons.window - 1 ({self.window - 1}) must be divisible by 4 (the planner U-Net halves it twice)")
+        return self
+
+
+class Normalization(_Strict):
+    widen: float = Field(0.1, ge=0.0, description="widen proprio min/max by this fraction (the original: 0.1)")
+    latent_bound: float | None = Field(None, gt=0, description="fixed |latent| bound; null: computed from data")
+    action: Literal["clip", "minmax"] = Field("clip", description="clip: actions already in [-1, 1] (robomimic)")
+
+
+class ModelSizes(_Strict):
+    size: Literal["tiny", "paper"] = "tiny"
+
+
+class TrainSettings(_Strict):
+    seed: int = 1
+    vae_steps: int = Field(300_000, ge=1)
+    vae_batch_size: int = Field(128, ge=1)
+    steps: int = Field(500_000, ge=1, description="planner + IDM gradient steps")
+    batch_size: int = Field(256, ge=1, description="planner windows per batch")
+    idm_batch_size: int = Field(2048, ge=1, description="IDM transitions per batch")
+    lr: float = Field(1e-4, gt=0)
+    warmup_steps: int = Field(1000, ge=0)
+    log_every: int = Field(10, ge=1)
+    checkpoint_every: int = Field(100_000, ge=1)
+    num_workers: int = Field(0, ge=0)
+
+
+class EvalSettings(_Strict):
+    env: str | None = None
+    episodes: int = Field(50, ge=1)
+    horizon: int = Field(400, ge=1)
+    seed: int = 0
+    sampler: Literal["ddpm", "ddim"] = "ddim"
+    ddim_steps: int = Field(10, ge=1)
+    workers: int = Field(1, ge=1)
+
+
+class Recipe(_Strict):
+    """One LDP (or DP) training recipe."""
+
+    name: str
+    method: Literal["ldp", "dp"] = "ldp"
+    task: str = ""
+    store: str = Field(description="store path, relative to the recipe file or absolute")
+    split: str | None = Field(None, description="split name; parts in the selections refer to it")
+    data: DataConfig = Field(default_factory=DataConfig)
+    vae: Selection = Field(default_factory=Selection)
+    planner: PlannerSelection = Field(default_factory=PlannerSelection)
+    idm: IdmSelection = Field(default_factory=IdmSelection)
+    val_parts: list[str] = Field(default_factory=lambda: ["val"], description="split parts held out for validation")
+    horizons: Horizons = Field(default_factory=Horizons)
+    normalization: Normalization = Field(default_factory=Normalization)
+    model: ModelSizes = Field(default_factory=ModelSizes)
+    train: TrainSettings = Field(default_factory=TrainSettings)
+    eval: EvalSettings = Field(default_factory=EvalSettings)
+
+    @classmethod
+    def load(cls, path: str | Path, overrides: dict[str, Any] | None = None) -> Recipe:
+        p = Path(path)
+        try:
+            raw = yaml.safe_load(p.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{p}: no such recipe") from None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{p}: not valid YAML: {str(exc).splitlines()[0]}") from None
+        if not isinstance(raw, dict):
+            raise ConfigError(f"{p}: a recipe is a mapping of fields")
+        for key, value in (overrides or {}).items():
+            _set_dotted(raw, key, value)
+        try:
+            recipe = cls.model_validate(raw)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            loc = ".".join(str(x) for x in err["loc"]) or "(root)"
+            raise ConfigError(f"{p}: {loc}: {err['msg']}") from None
+        if not Path(recipe.store).is_absolute() and "://" not in recipe.store:
+            recipe.store = str((p.parent / recipe.store).resolve()) if (p.parent / recipe.store).exists() else recipe.store
+        return recipe
+
+
+def _set_dotted(d: dict[str, Any], key: str, value: Any) -> None:
+    parts = key.split(".")
+    for k in parts[:-1]:
+        d = d.setdefault(k, {})
+        if not isinstance(d, dict):
+            raise ConfigError(f"override {key}: '{k}' is not a mapping")
+    d[parts[-1]] = value
+
+
+@dataclass
+class ResolvedData:
+    """Episode ids per role, after checking the recipe against the store."""
+
+    vae: list[int]
+    planner: list[int]
+    idm_optimal: list[int]
+    idm_suboptimal: list[int]
+    val: list[int]
+
+    def counts(self) -> dict[str, int]:
+        return {"vae": len(self.vae), "planner": len(self.planner), "idm_optimal": len(self.idm_optimal),
+                "idm_suboptimal": len(self.idm_suboptimal), "val": len(self.val)}
+
+
+def _select(store: Store, recipe: Recipe, sel: Selection, field: str) -> list[EpisodeRecord]:
+    try:
+        recs = store.episodes(as_query(sel.where))
+    except ValueError as exc:
+        raise ConfigError(f"recipe {recipe.name}: {field}.where: {exc}") from None
+    split = recipe.split
+    if split is None:
+        return recs
+    if sel.parts is not None:
+        return [r for r in recs if r.splits.get(split) in sel.parts]
+    return [r for r in recs if split in r.splits and r.splits[split] not in recipe.val_parts]
+
+
+def resolve(recipe: Recipe, store: Store) -> ResolvedData:
+    """Check ``recipe`` against ``store``; return the episode ids feeding each model."""
+    name = recipe.name
+    specs = store.stream_specs
+    if recipe.split and not any(recipe.split in r.splits for r in store.episodes()):
+        raise ConfigError(f"recipe {name}: split: the store has no split '{recipe.split}' "
+                          f"(make one with 'ldp-data split')")
+    if recipe.data.image_key not in specs:
+        raise ConfigError(f"recipe {name}: data.image_key: the store has no stream '{recipe.data.image_key}' "
+                          f"(it has {', '.join(s for s in specs if specs[s].kind == 'image') or 'no images'})")
+    img = specs[recipe.data.image_key]
+    if img.kind != "image":
+        raise ConfigError(f"recipe {name}: data.image_key: '{recipe.data.image_key}' is not an image stream")
+    if img.shape[0] != recipe.data.image_size or img.shape[1] != recipe.data.image_size:
+        raise ConfigError(f"recipe {name}: data.image_size: {recipe.data.image_size}, but the store's "
+                          f"{recipe.data.image_key} is {img.shape[0]}x{img.shape[1]} (re-ingest with --image-size)")
+    for k in recipe.data.proprio_keys:
+        if k not in specs:
+            raise ConfigError(f"recipe {name}: data.proprio_keys: the store has no stream '{k}'")
+    if "action" not in specs:
+        raise ConfigError(f"recipe {name}: the store has no action stream: nothing can train the IDM")
+
+    vae = _select(store, recipe, recipe.vae, "vae")
+    planner_sel = recipe.planner
+    if planner_sel.include_suboptimal:
+        planner_sel = planner_sel.model_copy(update={"where": ""})
+    planner = _select(store, recipe, planner_sel, "planner")
+    if not planner_sel.include_suboptimal:
+        bad = [r.id for r in planner if r.optimal is not True]
+        if bad:
+            raise ConfigError(f"recipe {name}: planner.where selects {len(bad)} non-optimal episodes "
+                              f"(e.g. {bad[0]}); set planner.include_suboptimal to plan on them")
+    idm = [r for r in _select(store, recipe, recipe.idm, "idm") if r.has_actions]
+    idm_opt = [r for r in idm if r.optimal is True]
+    idm_sub = [r for r in idm if r.optimal is not True]
+    val = ([r for r in store.episodes() if recipe.split and r.splits.get(recipe.split) in recipe.val_parts]
+           if recipe.split else [])
+    for label_, recs in (("vae", vae), ("planner", planner)):
+        if not recs:
+            raise ConfigError(f"recipe {name}: {label_}: the selection is empty "
+                              f"(where '{getattr(recipe, label_).where}', parts {getattr(recipe, label_).parts})")
+    frac = recipe.idm.optimal_fraction
+    if frac > 0 and not idm_opt:
+        raise ConfigError(f"recipe {name}: idm: optimal_fraction {frac} but the selection has no optimal "
+                          "episodes with actions")
+    if frac < 1 and not idm_sub:
+        raise ConfigError(f"recipe {name}: idm.optimal_fraction: {frac} asks for suboptimal transitions, but "
+                          "the IDM selection has no suboptimal episodes with actions (use 1.0 for expert-only)")
+    window = recipe.horizons.window
+    longest = max(r.length for r in planner)
+    if longest < window:
+        raise ConfigError(f"recipe {name}: horizons.window: {window} is longer than every planner episode "
+                          f"(longest {longest} steps)")
+    return ResolvedData(vae=[r.id for r in vae], planner=[r.id for r in planner],
+                        idm_optimal=[r.id for r in idm_opt], idm_suboptimal=[r.id for r in idm_sub],
+                        val=[r.id for r in val])
