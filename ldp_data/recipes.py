@@ -81,6 +81,9 @@ class Normalization(_Strict):
 
 class ModelSizes(_Strict):
     size: Literal["tiny", "paper"] = "tiny"
+    vae_beta: float | None = Field(None, ge=0, description="VAE KL weight: 1e-5 Lift, 1e-6 Can/Square, 1e-7 ALOHA")
+    planner_down_dims: list[int] | None = Field(None, description="planner U-Net widths (paper: [256,512,1024]; ALOHA [512,1024,2048])")
+    idm_blocks: int | None = Field(None, ge=1, description="IDM residual blocks (paper: 3; Can: 5)")
 
 
 class TrainSettings(_Strict):

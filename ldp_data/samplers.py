@@ -259,7 +259,7 @@ class WindowSampler(_StoreSampler):
         return {
             "obs": torch.from_numpy(self.data.obs[t]),
             "future": torch.from_numpy(self.data.obs[idx]),
-            "pad": torch.from_numpy(pad),
+            "pad_mask": torch.from_numpy(pad),
             "episode": torch.from_numpy(self.frame_episode[t]),
         }
 

@@ -12,12 +12,16 @@ from pathlib import Path
 from pydantic import BaseModel
 
 from ldp_data.models import EpisodeRecord, ProvenanceRecord, StoreInfo, StreamSpec
+from ldp_data.recipes import Recipe
+from ldp_data.sources.teleop.mapping import TeleopMapping
 
 SCHEMA_MODELS: dict[str, type[BaseModel]] = {
     "store-info": StoreInfo,
     "stream-spec": StreamSpec,
     "episode-record": EpisodeRecord,
     "provenance-record": ProvenanceRecord,
+    "teleop-mapping": TeleopMapping,
+    "recipe": Recipe,
 }
 
 SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"

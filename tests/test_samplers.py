@@ -121,7 +121,7 @@ def test_windows_pad_at_the_end(store: Store, store_path: Path) -> None:
     stats = compute_stats(store, LAYOUT, r.planner, r.idm_optimal, widen=0.0, latent_bound=100000.0)
     w = WindowSampler(str(store_path), r.planner, LAYOUT, stats, horizon=9, batch_size=256, seed=0)
     b = w.sample(np.random.default_rng(0))
-    assert b["obs"].shape == (256, 7) and b["future"].shape == (256, 8, 7) and b["pad"].shape == (256, 8)
+    assert b["obs"].shape == (256, 7) and b["future"].shape == (256, 8, 7) and b["pad_mask"].shape == (256, 8)
     lat = lambda x: (x[..., 0].numpy() + 1) / 2 * 200000 - 100000  # noqa: E731
     cur, fut = lat(b["obs"]), lat(b["future"])
     for k in range(256):
@@ -130,8 +130,8 @@ def test_windows_pad_at_the_end(store: Store, store_path: Path) -> None:
         n = store.episode(ep).length
         want = np.minimum(t + np.arange(1, 9), n - 1) + 1000 * ep
         np.testing.assert_allclose(fut[k], want, atol=0.05)
-        assert b["pad"][k].tolist() == (t + np.arange(1, 9) > n - 1).tolist()
-    assert bool(b["pad"].any()) and not bool(b["pad"].all())
+        assert b["pad_mask"][k].tolist() == (t + np.arange(1, 9) > n - 1).tolist()
+    assert bool(b["pad_mask"].any()) and not bool(b["pad_mask"].all())
 
 
 def test_normalisation_ignores_validation_episodes(store: Store, store_path: Path) -> None:

@@ -26,6 +26,8 @@ app.add_typer(ingest_app, name="ingest")
 # One module per group of commands; each adds its commands with register(app, ingest_app).
 COMMAND_MODULES = [
     "ldp_data.cli.store_cmds",
+    "ldp_data.cli.aloha",
+    "ldp_data.cli.teleop",
 ]
 
 for _name in COMMAND_MODULES:

@@ -162,7 +162,7 @@ class Table:
 
     def apply_row(self, i: int, row: dict[str, Any]) -> None:
         """After commit: reflect a written row in memory."""
-        for name, (dtype, fill) in COLUMNS.items():
+        for name, (_, fill) in COLUMNS.items():
             value = _encode(name, row.get(name, fill))
             col = self.cols[name]
             if i >= col.shape[0]:
