@@ -82,6 +82,8 @@ class Normalization(_Strict):
 class ModelSizes(_Strict):
     size: Literal["tiny", "paper"] = "tiny"
     vae_beta: float | None = Field(None, ge=0, description="VAE KL weight: 1e-5 Lift, 1e-6 Can/Square, 1e-7 ALOHA")
+    vae_channels: list[int] | None = Field(None, description="VAE block widths (paper: [128,256,256,256,256,256])")
+    vae_norm_groups: int | None = Field(None, ge=1, description="VAE GroupNorm groups (paper: 32)")
     planner_down_dims: list[int] | None = Field(None, description="planner U-Net widths (paper: [256,512,1024]; ALOHA [512,1024,2048])")
     idm_blocks: int | None = Field(None, ge=1, description="IDM residual blocks (paper: 3; Can: 5)")
 
@@ -131,15 +133,10 @@ class Recipe(_Strict):
 
     @classmethod
     def load(cls, path: str | Path, overrides: dict[str, Any] | None = None) -> Recipe:
+        """Read a recipe file; ``extends: other.yaml`` (or a list) merges it over its bases, and
+        ``overrides`` (dotted keys, e.g. ``{"train.steps": 100}``) over the result."""
         p = Path(path)
-        try:
-            raw = yaml.safe_load(p.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: no such recipe") from None
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{p}: not valid YAML: {str(exc).splitlines()[0]}") from None
-        if not isinstance(raw, dict):
-            raise ConfigError(f"{p}: a recipe is a mapping of fields")
+        raw = _load_raw(p, ())
         for key, value in (overrides or {}).items():
             _set_dotted(raw, key, value)
         try:
@@ -151,6 +148,33 @@ class Recipe(_Strict):
         if not Path(recipe.store).is_absolute() and "://" not in recipe.store:
             recipe.store = str((p.parent / recipe.store).resolve()) if (p.parent / recipe.store).exists() else recipe.store
         return recipe
+
+
+def _load_raw(p: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
+    if p.resolve() in chain:
+        raise ConfigError(f"{p}: extends itself through {' -> '.join(str(c) for c in chain)}")
+    try:
+        raw = yaml.safe_load(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such recipe") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{p}: not valid YAML: {str(exc).splitlines()[0]}") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{p}: a recipe is a mapping of fields")
+    bases = raw.pop("extends", None)
+    if bases is None:
+        return raw
+    merged: dict[str, Any] = {}
+    for base in [bases] if isinstance(bases, str) else list(bases):
+        merged = _deep_merge(merged, _load_raw(p.parent / base, (*chain, p.resolve())))
+    return _deep_merge(merged, raw)
+
+
+def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def _set_dotted(d: dict[str, Any], key: str, value: Any) -> None:

@@ -73,6 +73,10 @@ def build_vae_config(recipe: Recipe) -> VAEConfig:
     over: dict[str, Any] = {"image_size": recipe.data.image_size}
     if recipe.model.vae_beta is not None:
         over["beta"] = recipe.model.vae_beta
+    if recipe.model.vae_channels:
+        over["block_out_channels"] = recipe.model.vae_channels
+    if recipe.model.vae_norm_groups:
+        over["norm_num_groups"] = recipe.model.vae_norm_groups
     return VAEConfig.preset(recipe.model.size, **over)
 
 
