@@ -26,8 +26,10 @@ app.add_typer(ingest_app, name="ingest")
 # One module per group of commands; each adds its commands with register(app, ingest_app).
 COMMAND_MODULES = [
     "ldp_data.cli.store_cmds",
+    "ldp_data.cli.train_cmds",
     "ldp_data.cli.aloha",
     "ldp_data.cli.teleop",
+    "ldp_data.cli.interop",
 ]
 
 for _name in COMMAND_MODULES:
