@@ -264,7 +264,7 @@ def resolve(recipe: Recipe, store: Store) -> ResolvedData:
                           "the IDM selection has no suboptimal episodes with actions (use 1.0 for expert-only)")
     window = recipe.horizons.window
     longest = max(r.length for r in planner)
-    if longest < window:
+    if longest < window and recipe.method == "ldp":
         raise ConfigError(f"recipe {name}: horizons.window: {window} is longer than every planner episode "
                           f"(longest {longest} steps)")
     return ResolvedData(vae=[r.id for r in vae], planner=[r.id for r in planner],

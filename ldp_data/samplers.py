@@ -325,3 +325,52 @@ class TransitionSampler(_StoreSampler):
         rng = _stream_seed(self.seed)
         while True:
             yield self.sample(rng)
+
+
+class ChunkSampler(_StoreSampler):
+    """Diffusion Policy batches: ``image`` (B, 3, H, W) in [-1, 1] and ``proprio`` (B, P) at t,
+    ``action`` (B, horizon, A) for t..t+horizon-1, end padded by repeating the last valid action
+    (``pad_mask`` marks it). Only steps with a valid action start a chunk."""
+
+    def __init__(self, store_path: str, episodes: Sequence[int], image_key: str, proprio: ObsLayout, stats: Stats,
+                 horizon: int, batch_size: int, seed: int = 0) -> None:
+        super().__init__(store_path, batch_size, seed)
+        if proprio.latent_key is not None:
+            raise ConfigError("ChunkSampler: the proprio layout must not include a latent stream")
+        self.image_key = image_key
+        self.horizon = horizon
+        self.data = _VectorEpisodes(self.store, proprio, episodes, stats, with_actions=True)
+        assert self.data.valid is not None
+        ep_of = np.repeat(np.arange(len(self.data.starts)), self.data.lengths)
+        self.global_start = np.repeat(np.asarray([self.store.episode(int(i)).start for i in self.data.episode_ids]),
+                                      self.data.lengths) + (np.arange(len(ep_of)) - self.data.starts[ep_of])
+        # last valid action of each frame's episode bounds the chunk
+        last_valid = np.zeros(len(self.data.starts), dtype=np.int64)
+        for k, (s, n) in enumerate(zip(self.data.starts, self.data.lengths, strict=True)):
+            v = np.flatnonzero(self.data.valid[s : s + n])
+            last_valid[k] = s + (v[-1] if len(v) else -1)
+        self.last = last_valid[ep_of]
+        self.frames = np.flatnonzero(self.data.valid)
+        if len(self.frames) == 0:
+            raise ConfigError("ChunkSampler: the selected episodes have no valid actions")
+
+    def sample(self, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        frames = _shard(self.frames)
+        t = frames[rng.integers(0, len(frames), size=self.batch_size)]
+        idx = t[:, None] + np.arange(self.horizon)[None, :]
+        last = self.last[t][:, None]
+        pad = idx > last
+        idx = np.minimum(idx, last)
+        assert self.data.actions is not None
+        images = np.stack([self.store.read_frame(self.image_key, int(self.global_start[i])) for i in t])
+        return {
+            "image": torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0),
+            "proprio": torch.from_numpy(self.data.obs[t]),
+            "action": torch.from_numpy(self.data.actions[idx]),
+            "pad_mask": torch.from_numpy(pad),
+        }
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        rng = _stream_seed(self.seed)
+        while True:
+            yield self.sample(rng)

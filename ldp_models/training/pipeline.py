@@ -35,8 +35,17 @@ import yaml
 
 from ldp_data.errors import ConfigError
 from ldp_data.recipes import Recipe, ResolvedData, resolve
-from ldp_data.samplers import FrameSampler, ObsLayout, Stats, TransitionSampler, WindowSampler, compute_stats
+from ldp_data.samplers import (
+    ChunkSampler,
+    FrameSampler,
+    ObsLayout,
+    Stats,
+    TransitionSampler,
+    WindowSampler,
+    compute_stats,
+)
 from ldp_data.store import Store
+from ldp_models.dp_baseline import DiffusionPolicy, DPConfig
 from ldp_models.idm import IDMConfig, InverseDynamics
 from ldp_models.normalizer import Normalizer
 from ldp_models.planner import LatentPlanner, PlannerConfig
@@ -201,9 +210,8 @@ def heldout_metrics(recipe: Recipe, store_path: str, vae: VAE, policy: LDPPolicy
 def train(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None = None,
           device: str = "auto") -> RunResult:
     """Run every stage of ``recipe``; resumable: rerun with the same ``run_dir`` to continue."""
-    if recipe.method != "ldp":
-        raise ConfigError(f"recipe {recipe.name}: method '{recipe.method}': 'ldp-data train' runs LDP recipes; "
-                          "train the DP baseline with ldp_models.dp_baseline")
+    if recipe.method == "dp":
+        return train_dp(recipe, run_dir, progress=progress, device=device)
     run = Path(run_dir)
     master = _rank() == 0
     with Store.open(recipe.store) as st:
@@ -276,6 +284,7 @@ def train(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None = 
                           device=device, keep_checkpoints=False)
     joint = _Joint(policy)
     res = train_loop(joint, _stream(joint_batches, "planner+idm", tr.steps, progress), ldp_cfg)
+    _barrier()
     joint.load_state_dict(load_checkpoint(run / "ldp" / "latest.pt", dev)["model"])
     timings["planner_idm_s"] = time.perf_counter() - t0
 
@@ -311,3 +320,76 @@ def load_policy(run_dir: str | Path, device: str = "auto") -> tuple[LDPPolicy, R
                                               idm_steps=recipe.eval.ddim_steps, seed=recipe.eval.seed))
     _Joint(policy).load_state_dict(load_checkpoint(run / "ldp" / "latest.pt", dev)["model"])
     return policy.to(dev).eval(), recipe, stats
+
+
+def _short(key: str) -> str:
+    return key.rsplit("/", 1)[-1]
+
+
+def dp_config(recipe: Recipe, proprio_dim: int, action_dim: int) -> DPConfig:
+    return DPConfig.preset(
+        recipe.model.size, action_dim=action_dim, proprio_dim=proprio_dim, image_size=recipe.data.image_size,
+        horizon=recipe.horizons.window - 1, n_action_steps=recipe.horizons.action,
+        image_key=_short(recipe.data.image_key), proprio_keys=["proprio"])
+
+
+def dp_normalizer(stats: Stats) -> Normalizer:
+    return (Normalizer().set("proprio", "minmax", torch.from_numpy(stats.obs_min), torch.from_numpy(stats.obs_max))
+            .set("action", "minmax", torch.from_numpy(stats.action_min), torch.from_numpy(stats.action_max)))
+
+
+def train_dp(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None = None,
+             device: str = "auto") -> RunResult:
+    """The Diffusion Policy baseline on the recipe's IDM selection (action-labelled episodes):
+    image + proprio at t -> the next ``window - 1`` actions. Also makes the paper's
+    under-trained-BC failure data (train for ~1,000 steps, then ``ldp-data eval --keep failures``)."""
+    run = Path(run_dir)
+    master = _rank() == 0
+    with Store.open(recipe.store) as st:
+        data = resolve(recipe, st)
+        action_dim = st.stream_specs["action"].shape[0]
+        layout = ObsLayout(latent_key=None, proprio_keys=list(recipe.data.proprio_keys))
+        episodes = data.idm_optimal + (data.idm_suboptimal if recipe.idm.optimal_fraction < 1 else [])
+        stats = compute_stats(st, layout, episodes, episodes, widen=recipe.normalization.widen,
+                              action_mode=recipe.normalization.action)
+        proprio_dim = sum(d for _, d in layout.dims(st))
+    if master:
+        run.mkdir(parents=True, exist_ok=True)
+        (run / "recipe.yaml").write_text(yaml.safe_dump(recipe.model_dump(mode="json"), sort_keys=False))
+        (run / "selection.json").write_text(json.dumps({"counts": {"dp": len(episodes), "val": len(data.val)},
+                                                         "ids": {"dp": episodes, "val": data.val}}, indent=1))
+        (run / "stats.json").write_text(json.dumps(stats.to_json(), indent=1))
+    tr = recipe.train
+    model = DiffusionPolicy(dp_config(recipe, proprio_dim, action_dim), normalizer=dp_normalizer(stats))
+    chunks = ChunkSampler(recipe.store, episodes, recipe.data.image_key, layout, stats, recipe.horizons.window - 1,
+                          tr.batch_size, seed=tr.seed)
+
+    def batches(start: int) -> Iterator[Any]:
+        rng = np.random.default_rng([tr.seed, start, _rank()])
+        while True:
+            yield chunks.sample(rng)
+
+    cfg = TrainConfig(out_dir=str(run / "dp"), max_steps=tr.steps, lr=tr.lr,
+                      warmup_steps=min(tr.warmup_steps, tr.steps // 10), log_every=tr.log_every,
+                      checkpoint_every=tr.checkpoint_every, eval_every=0, seed=tr.seed, device=device,
+                      keep_checkpoints=False)
+    t0 = time.perf_counter()
+    res = train_loop(model, _stream(batches, "dp", tr.steps, progress), cfg)
+    timings = {"dp_s": time.perf_counter() - t0}
+    metrics = {"final_loss": float(np.mean(res.losses[-10:])) if res.losses else float("nan")}
+    if master:
+        (run / "metrics.json").write_text(json.dumps(metrics, indent=1))
+        (run / "timings.json").write_text(json.dumps(timings, indent=1))
+    _barrier()
+    return RunResult(run_dir=run, counts={"dp": len(episodes), "val": len(data.val)}, timings=timings, metrics=metrics)
+
+
+def load_dp_policy(run_dir: str | Path, device: str = "auto") -> tuple[DiffusionPolicy, Recipe, Stats]:
+    run = Path(run_dir)
+    recipe = Recipe.model_validate(yaml.safe_load((run / "recipe.yaml").read_text()))
+    stats = Stats.from_json(json.loads((run / "stats.json").read_text()))
+    dev = pick_device(device)
+    model = DiffusionPolicy(dp_config(recipe, len(stats.obs_min), len(stats.action_min)),
+                            normalizer=dp_normalizer(stats))
+    model.load_state_dict(load_checkpoint(run / "dp" / "latest.pt", dev)["model"])
+    return model.to(dev).eval(), recipe, stats

@@ -1,0 +1,129 @@
+"""ldp-data train end to end on a tiny store: stages, latents in the store, resume, DDP."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ldp_data.curation import LabelChange, label, split_paper
+from ldp_data.recipes import Recipe
+from ldp_data.sources.base import ingest_sources
+from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
+from ldp_data.store import Store
+from ldp_data.testing.synthetic import write_robomimic
+
+from .helpers import run_cli
+
+ROOT = Path(__file__).resolve().parents[1]
+FAST = {"train.vae_steps": 3, "train.vae_batch_size": 4, "train.steps": 4, "train.batch_size": 8,
+        "train.idm_batch_size": 16, "train.log_every": 1, "train.checkpoint_every": 2,
+        "model.vae_channels": [8, 16, 16, 16, 16, 16], "model.vae_norm_groups": 4}
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("train")
+    demos = write_robomimic(d / "demos.hdf5", n_demos=8, length=14, image_size=64, cameras=("agentview",))
+    fails = write_robomimic(d / "fails.hdf5", n_demos=4, length=14, image_size=64, cameras=("agentview",),
+                            seed=3, success=[False] * 4)
+    path = d / "store.zarr"
+    with Store.create(path) as st:
+        ingest_sources(st, [lambda: RobomimicSource(demos, RobomimicOptions())], command="t", args={})
+        ingest_sources(st, [lambda: RobomimicSource(fails, RobomimicOptions(optimality="from-success"))],
+                       command="t", args={})
+        split_paper(st, "paper", expert=3, action_free=4, suboptimal=4, val=1, seed=0)
+        label(st, "split:paper=action_free", LabelChange(strip_actions=True))
+    return path
+
+
+def _recipe(store: Path, **extra: object) -> Recipe:
+    return Recipe.load(ROOT / "recipes" / "lift" / "tiny" / "ldp_actionfree_subopt.yaml",
+                       {"store": str(store), **FAST, **extra})
+
+
+def test_train_stages_latents_and_resume(tiny_store: Path, tmp_path: Path) -> None:
+    from ldp_models.training.pipeline import latent_key_for, train
+
+    torch.set_num_threads(1)
+    run = tmp_path / "run"
+    r = train(_recipe(tiny_store), run)
+    assert r.counts == {"vae": 11, "planner": 7, "idm_optimal": 3, "idm_suboptimal": 4, "val": 1}
+    for f in ("recipe.yaml", "selection.json", "stats.json", "metrics.json", "timings.json", "vae/latest.pt",
+              "ldp/latest.pt", "ldp/train_log.csv"):
+        assert (run / f).exists(), f
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["heldout"] == 1.0 and all(np.isfinite(v) for v in m.values())
+    st = Store.open(tiny_store)
+    key = latent_key_for("obs/agentview_image")
+    spec = st.stream_specs[key]
+    assert spec.shape == [16] and spec.derived_from["image_key"] == "obs/agentview_image"
+    lat = st.read_episode(0, streams=[key])[key]
+    assert lat.shape == (st.episode(0).length, 16) and np.isfinite(lat).all()
+    n_prov = len(st.provenance())
+    # resume: more planner steps continue from step 4; the VAE is unchanged so latents are reused
+    r2 = train(_recipe(tiny_store, **{"train.steps": 6}), run)
+    rows = (run / "ldp" / "train_log.csv").read_text().strip().splitlines()
+    assert [int(x.split(",")[0]) for x in rows[1:]] == [1, 2, 3, 4, 5, 6]
+    assert len(Store.open(tiny_store).provenance()) == n_prov
+    assert torch.load(run / "ldp" / "latest.pt", weights_only=False)["step"] == 6
+    assert r2.metrics["final_loss"] > 0
+
+
+def test_new_vae_invalidates_latents(tiny_store: Path, tmp_path: Path) -> None:
+    from ldp_models.training.pipeline import latent_key_for, train
+
+    torch.set_num_threads(1)
+    train(_recipe(tiny_store, **{"train.seed": 5}), tmp_path / "a")
+    key = latent_key_for("obs/agentview_image")
+    first = Store.open(tiny_store).stream_specs[key].derived_from["vae_checkpoint"]
+    train(_recipe(tiny_store, **{"train.seed": 6}), tmp_path / "b")
+    second = Store.open(tiny_store).stream_specs[key].derived_from["vae_checkpoint"]
+    assert first != second
+
+
+def test_cli_check_and_bad_recipe(tiny_store: Path, tmp_path: Path) -> None:
+    recipe = ROOT / "recipes" / "lift" / "tiny" / "ldp_subopt.yaml"
+    out = run_cli("train", str(recipe), "--store", str(tiny_store), "--check", "--json", check=True)
+    assert json.loads(out.stdout)["counts"]["idm_suboptimal"] == 4
+    bad = run_cli("train", str(recipe), "--store", str(tiny_store), "--set", "horizons.window=41")
+    assert bad.returncode == 1 and "horizons.window" in bad.stderr and "Traceback" not in bad.stderr
+    bad = run_cli("train", str(recipe), "--store", str(tiny_store), "--set", "train.stepz=3")
+    assert bad.returncode == 1 and "train.stepz" in bad.stderr
+
+
+def _ddp_worker(rank: int, store: str, run: str, init: str) -> None:
+    import torch.distributed as dist
+
+    from ldp_models.training.pipeline import train
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{init}", rank=rank, world_size=2)
+    try:
+        train(_recipe(Path(store)), run, device="cpu")
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_two_process_gloo_ddp_run(tiny_store: Path, tmp_path: Path) -> None:
+    torch.multiprocessing.spawn(_ddp_worker, args=(str(tiny_store), str(tmp_path / "run"), str(tmp_path / "init")),
+                                nprocs=2, join=True)
+    assert torch.load(tmp_path / "run" / "ldp" / "latest.pt", weights_only=False)["step"] == 4
+    assert (tmp_path / "run" / "metrics.json").exists()
+
+
+def test_dp_baseline_trains_from_the_recipe(tiny_store: Path, tmp_path: Path) -> None:
+    from ldp_models.training.pipeline import load_dp_policy, train
+
+    torch.set_num_threads(1)
+    r = Recipe.load(ROOT / "recipes" / "lift" / "tiny" / "dp.yaml", {"store": str(tiny_store), **FAST})
+    res = train(r, tmp_path / "dp")
+    assert res.counts == {"dp": 3, "val": 1} and np.isfinite(res.metrics["final_loss"])
+    policy, recipe, stats = load_dp_policy(tmp_path / "dp", device="cpu")
+    obs = {"agentview_image": np.zeros((64, 64, 3), np.uint8), "proprio": np.zeros(9, np.float32)}
+    actions = policy.act(obs, sampler="ddim", num_inference_steps=2)
+    assert actions.shape == (8, 7)
