@@ -27,6 +27,7 @@ app.add_typer(ingest_app, name="ingest")
 COMMAND_MODULES = [
     "ldp_data.cli.store_cmds",
     "ldp_data.cli.train_cmds",
+    "ldp_data.cli.eval_cmds",
     "ldp_data.cli.aloha",
     "ldp_data.cli.teleop",
     "ldp_data.cli.interop",

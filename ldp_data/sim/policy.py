@@ -70,6 +70,12 @@ def make_policy(name: str, env_name: str, perturbation: Perturbation | None = No
         return expert_for(env_name, perturbation if perturbation is not None else Perturbation.noisy_default())
     if name == "random":
         return RandomPolicy()
+    if name.startswith("run:"):  # a trained ldp-data run directory (LDP or DP)
+        import os
+
+        from ldp_models.evaluation import policy_from_run
+
+        return policy_from_run(name[4:], plan_dir=os.environ.get("LDP_DATA_PLAN_DIR") or None)
     if ":" not in name:
         raise ConfigError(f"--policy: expected scripted, scripted-noisy, random or module:Class, got '{name}'")
     mod_name, _, cls_name = name.partition(":")
