@@ -43,7 +43,7 @@ from PIL import Image
 
 from ldp_data.episode import Episode, StreamInfo
 from ldp_data.errors import ConfigError, SourceError, SourceFieldError
-from ldp_data.sources.base import EpisodeSource, resize_filter_name, resize_images
+from ldp_data.sources.base import EpisodeSource, open_hdf5, resize_filter_name, resize_images
 
 RATE_HZ = 50.0
 JOINT_NAMES = [
@@ -144,17 +144,7 @@ class AlohaSource(EpisodeSource):
         self.path = str(path)
         self.opts = options or AlohaOptions()
         self.key = Path(self.path).stem
-        p = Path(self.path)
-        if not p.exists():
-            raise SourceError(self.path, "no such file")
-        if p.stat().st_size == 0:
-            raise SourceError(self.path, "empty file (0 bytes), not an ALOHA HDF5 episode")
-        if not h5py.is_hdf5(self.path):
-            raise SourceError(self.path, "not an HDF5 file")
-        try:
-            self._f = h5py.File(self.path, "r")
-        except OSError as exc:
-            raise SourceError(self.path, f"HDF5 file cannot be opened (truncated or corrupt?): {exc}") from None
+        self._f = open_hdf5(self.path, "an ALOHA HDF5 episode")
         self._cams: list[_Camera] | None = None
         self._n = 0
 

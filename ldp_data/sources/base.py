@@ -11,13 +11,15 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 from PIL import Image
 
 from ldp_data.episode import Episode
-from ldp_data.errors import ConfigError
+from ldp_data.errors import ConfigError, SourceError
 from ldp_data.store import Store
 
 RESIZE_FILTER = "area (PIL BOX) when shrinking, bicubic when enlarging"
@@ -48,6 +50,21 @@ class EpisodeSource(ABC):
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release file handles; safe to call twice."""
+
+
+def open_hdf5(path: str, what: str) -> h5py.File:
+    """Open ``path`` read-only as HDF5, or raise a one-line :class:`SourceError` saying why not."""
+    p = Path(path)
+    if not p.exists():
+        raise SourceError(path, "no such file")
+    if p.stat().st_size == 0:
+        raise SourceError(path, f"empty file (0 bytes), not {what}")
+    if not h5py.is_hdf5(path):
+        raise SourceError(path, "not an HDF5 file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise SourceError(path, f"HDF5 file cannot be opened (truncated or corrupt?): {exc}") from None
 
 
 def resize_images(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:

@@ -22,7 +22,7 @@ import numpy as np
 
 from ldp_data.episode import Episode, StreamInfo
 from ldp_data.errors import ConfigError, SourceError, SourceFieldError
-from ldp_data.sources.base import EpisodeSource, resize_filter_name, resize_images
+from ldp_data.sources.base import EpisodeSource, open_hdf5, resize_filter_name, resize_images
 
 Optimality = Literal["optimal", "suboptimal", "unknown", "from-success"]
 QUALITY_KEYS = ("better", "okay", "worse")
@@ -79,17 +79,7 @@ class RobomimicSource(EpisodeSource):
     def __init__(self, path: str | Path, options: RobomimicOptions | None = None) -> None:
         self.path = str(path)
         self.opts = options or RobomimicOptions()
-        p = Path(self.path)
-        if not p.exists():
-            raise SourceError(self.path, "no such file")
-        if p.stat().st_size == 0:
-            raise SourceError(self.path, "empty file (0 bytes), not a robomimic HDF5")
-        if not h5py.is_hdf5(self.path):
-            raise SourceError(self.path, "not an HDF5 file")
-        try:
-            self._f = h5py.File(self.path, "r")
-        except OSError as exc:
-            raise SourceError(self.path, f"HDF5 file cannot be opened (truncated or corrupt?): {exc}") from None
+        self._f = open_hdf5(self.path, "a robomimic HDF5")
         try:
             if "data" not in self._f or not isinstance(self._f["data"], h5py.Group):
                 raise SourceError(self.path, "no 'data' group: not a robomimic file")
