@@ -145,7 +145,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, nargs="+", default=[20000, 40000])
     ap.add_argument("--chunks", type=int, nargs="+", default=[1, 8], help="frames per chunk to compare")
-    ap.add_argument("--codecs", nargs="+", default=["zstd:3", "zstd:1"])
+    ap.add_argument("--codecs", nargs="+", default=["zstd:3", "zstd:1", "none"])
     ap.add_argument("--reads", type=int, default=2000)
     args = ap.parse_args()
     OUT.mkdir(exist_ok=True)

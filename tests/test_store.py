@@ -249,8 +249,8 @@ def test_episode_validation_messages() -> None:
         e.validate()
 
 
-@pytest.mark.parametrize("fpc,shard", [(1, 8), (4, 8), (3, 9)])
-def test_image_fast_path_is_plain_zarr(store_path: Path, fpc: int, shard: int) -> None:
+@pytest.mark.parametrize("fpc,shard,codec", [(1, 8, "zstd:3"), (4, 8, "zstd:1"), (3, 9, "zstd:3"), (2, 8, "none")])
+def test_image_fast_path_is_plain_zarr(store_path: Path, fpc: int, shard: int, codec: str) -> None:
     """Frames appended by the store's direct shard writer read back identically through
     zarr-python itself, including action-free / image-less episodes (fill) and odd lengths."""
     import zarr
@@ -260,7 +260,8 @@ def test_image_fast_path_is_plain_zarr(store_path: Path, fpc: int, shard: int) -
     eps = [make_episode(n, seed=i) for i, n in enumerate((5, 1, 13, 7))]
     no_image = Episode(streams={"obs/robot0_eef_pos": np.ones((6, 3), np.float32)}, source_kind="t",
                        source_uri="m", source_key="noimg")
-    with Store.create(store_path, frames_per_chunk=fpc, steps_per_shard=shard) as st, st.operation("t"):
+    with Store.create(store_path, frames_per_chunk=fpc, steps_per_shard=shard, image_codec=codec) as st, \
+            st.operation("t"):
         for e in eps[:2]:
             st.append_episode(e)
         st.append_episode(no_image)

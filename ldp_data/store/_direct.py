@@ -44,15 +44,20 @@ def supported(arr: zarr.Array, local_root: Path | None) -> bool:
     if arr.dtype.kind not in "biuf" or arr.dtype.byteorder == ">":
         return False
     codecs = list(arr.metadata.codecs)  # type: ignore[union-attr]
-    if len(codecs) == 2:
-        return _bytes_ok(codecs[0]) and _zstd_ok(codecs[1]) and tuple(arr.chunks[1:]) == tuple(arr.shape[1:])
     if len(codecs) == 1 and isinstance(codecs[0], ShardingCodec):
         sc = codecs[0]
-        inner, index = list(sc.codecs), list(sc.index_codecs)
-        return (sc.index_location.value == "end" and len(inner) == 2 and _bytes_ok(inner[0]) and _zstd_ok(inner[1])
+        index = list(sc.index_codecs)
+        return (sc.index_location.value == "end" and _chain_ok(list(sc.codecs))
                 and len(index) == 2 and _bytes_ok(index[0]) and isinstance(index[1], Crc32cCodec)
                 and tuple(sc.chunk_shape[1:]) == tuple(arr.shape[1:]))
-    return False
+    return _chain_ok(codecs) and tuple(arr.chunks[1:]) == tuple(arr.shape[1:])
+
+
+def _chain_ok(codecs: list[object]) -> bool:
+    """``bytes`` then ``zstd``, or ``bytes`` alone (uncompressed)."""
+    if len(codecs) == 2:
+        return _bytes_ok(codecs[0]) and _zstd_ok(codecs[1])
+    return len(codecs) == 1 and _bytes_ok(codecs[0])
 
 
 class _Layout:
@@ -65,10 +70,11 @@ class _Layout:
             sc = codecs[0]
             self.rows_per_chunk = int(sc.chunk_shape[0])
             self.rows_per_file = int(arr.shards[0])  # type: ignore[index]
-            level = int(sc.codecs[1].level)  # type: ignore[attr-defined]
+            chain = list(sc.codecs)
         else:
             self.rows_per_chunk = self.rows_per_file = int(arr.chunks[0])
-            level = int(codecs[1].level)  # type: ignore[attr-defined]
+            chain = codecs
+        level = int(chain[1].level) if len(chain) == 2 else None  # type: ignore[attr-defined]
         self.chunks_per_file = self.rows_per_file // self.rows_per_chunk
         self.row_shape = tuple(arr.shape[1:])
         self.dtype = np.dtype(arr.dtype).newbyteorder("<")
@@ -77,17 +83,18 @@ class _Layout:
         self.dir = local_root / arr.path
         self._sep = arr.metadata.chunk_key_encoding.separator  # type: ignore[union-attr]
         self._ndim = arr.ndim
-        self._cctx = zstandard.ZstdCompressor(level=level)  # standard zstd frames, as zarr's codec writes
-        self._dctx = zstandard.ZstdDecompressor()
+        self._cctx = zstandard.ZstdCompressor(level=level) if level is not None else None  # standard zstd frames
+        self._dctx = zstandard.ZstdDecompressor() if level is not None else None
 
     def file_for(self, k: int) -> Path:
         return self.dir / self._sep.join(["c", str(k)] + ["0"] * (self._ndim - 1))
 
     def encode(self, rows: np.ndarray) -> bytes:
-        return self._cctx.compress(np.ascontiguousarray(rows, dtype=self.dtype).data)
+        raw = np.ascontiguousarray(rows, dtype=self.dtype)
+        return self._cctx.compress(raw.data) if self._cctx is not None else raw.tobytes()
 
     def decode(self, data: bytes) -> np.ndarray:
-        raw = self._dctx.decompress(data, max_output_size=self.chunk_nbytes)
+        raw = self._dctx.decompress(data, max_output_size=self.chunk_nbytes) if self._dctx is not None else data
         return np.frombuffer(raw, dtype=self.dtype).reshape((self.rows_per_chunk, *self.row_shape))
 
     def empty_chunk(self) -> np.ndarray:

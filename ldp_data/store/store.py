@@ -53,14 +53,20 @@ def _now() -> str:
 
 
 def make_codec(spec: str) -> Any:
-    """``'zstd:3'``, ``'blosc-lz4:5'``, ``'blosc-zstd:3'`` → a zarr v3 bytes-to-bytes codec."""
+    """``'zstd:3'``, ``'blosc-lz4:5'``, ``'blosc-zstd:3'`` → a zarr v3 bytes-to-bytes codec;
+    ``'none'`` → no compression (raw frames: the fastest random reads, the largest store)."""
     name, _, level_s = spec.partition(":")
-    level = int(level_s) if level_s else 3
+    if name == "none":
+        return None
+    try:
+        level = int(level_s) if level_s else 3
+    except ValueError:
+        raise StoreError(f"codec '{spec}': the level must be an integer") from None
     if name == "zstd":
         return ZstdCodec(level=level)
     if name.startswith("blosc-"):
         return BloscCodec(cname=name[6:], clevel=level, shuffle="noshuffle")
-    raise StoreError(f"unknown codec '{spec}' (use zstd:N, blosc-lz4:N or blosc-zstd:N)")
+    raise StoreError(f"unknown codec '{spec}' (use zstd:N, none, blosc-lz4:N or blosc-zstd:N)")
 
 
 def lowdim_chunk_rows(spec: StreamSpec) -> int:
@@ -571,7 +577,7 @@ class Store:
             chunks = (spec.frames_per_chunk, *spec.shape)
             shards = (spec.steps_per_shard or spec.frames_per_chunk, *spec.shape)
             data.create_array(name, shape=shape, dtype=spec.dtype, chunks=chunks, shards=shards,
-                              compressors=codec, fill_value=fill)
+                              compressors=codec if codec is not None else (), fill_value=fill)
         else:
             chunks = (lowdim_chunk_rows(spec), *spec.shape)
             data.create_array(name, shape=shape, dtype=spec.dtype, chunks=chunks, compressors=codec,
