@@ -53,7 +53,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         no_final_obs: Annotated[bool, typer.Option("--no-final-obs", help="Do not append next_obs[-1] as a final row.")] = False,
         task: Annotated[str | None, typer.Option("--task", help="Task name (default: env_args.env_name).")] = None,
         tag: Annotated[list[str] | None, typer.Option("--tag", help="Extra tag for every episode (repeatable).")] = None,
-        image_codec: Annotated[str, typer.Option("--image-codec", help="For a new store: zstd:N | blosc-lz4:N.")] = "zstd:3",
+        image_codec: Annotated[str, typer.Option("--image-codec", help="For a new store: zstd:N (lossless) | none (raw frames).")] = "zstd:3",
         frames_per_chunk: Annotated[int, typer.Option("--frames-per-chunk", help="For a new store: frames per image chunk.")] = 1,
         json_out: JsonOpt = False,
     ) -> None:
@@ -186,21 +186,84 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
     def inspect_cmd(
         store: Annotated[str, typer.Argument(help="Store directory or fsspec URL.")],
         where: Annotated[str | None, typer.Option("--where", "-w", help="Summarise only matching episodes.")] = None,
+        report: Annotated[Path | None, typer.Option(
+            "--report", help="Write a coverage report into this directory: report.html (self-contained), PNGs, report.json.")] = None,
+        compare: Annotated[str | None, typer.Option(
+            "--compare", help="With --report: another store, or a query on this one (e.g. 'split:default=val'), drawn side by side.")] = None,
+        preset: Annotated[str, typer.Option("--preset", help="With --report: key defaults: auto | robomimic | aloha | teleop.")] = "auto",
+        eef_key: Annotated[str, typer.Option("--eef-key", help="End-effector position stream (auto | none | NAME).")] = "auto",
+        object_key: Annotated[str, typer.Option("--object-key", help="Object stream, first 3 values = position (auto | none | NAME).")] = "auto",
+        joint_key: Annotated[str, typer.Option("--joint-key", help="Joint-position stream (auto | none | NAME).")] = "auto",
+        image_keys: Annotated[str | None, typer.Option("--image-keys", help="Comma-separated cameras (default: every image stream).")] = None,
+        latent_keys: Annotated[str | None, typer.Option("--latent-keys", help="Comma-separated latent streams (default: every latent/*).")] = None,
+        cells: Annotated[int, typer.Option("--cells", help="Coverage cells per axis of the end-effector box.")] = 4,
+        action_limit: Annotated[str, typer.Option(
+            "--action-limit", help="Actions expected in [-L, L] (default 1; 'none': the observed range; aloha preset: none).")] = "default",
         json_out: JsonOpt = False,
     ) -> None:
         """Summarise a store: episodes and frames by source × flags × split, streams, actions, tags.
 
-        Example: ldp-data inspect lift.zarr --json
+        With --report OUT: a coverage report of what the data covers, by LDP role.
+
+        Examples:
+          ldp-data inspect lift.zarr --json
+          ldp-data inspect lift.zarr --report lift-report/ --compare split:default=val
         """
         from ldp_data.inspect import render_summary, summarize
         from ldp_data.store import Store
 
-        with Store.open(store) as st:
-            summary = summarize(st, where)
+        if report is None:
+            if compare is not None:
+                from ldp_data.errors import ConfigError
+
+                raise ConfigError("--compare needs --report OUT")
+            with Store.open(store) as st:
+                summary = summarize(st, where)
+            if json_out:
+                print_json(summary)
+            else:
+                render_summary(summary)
+            return
+
+        from ldp_data.errors import ConfigError
+        from ldp_data.report import ReportConfig, build_report
+        from ldp_data.report.config import parse_keys
+
+        def key(v: str) -> str | None:
+            return None if v.lower() == "none" else v
+
+        kw: dict[str, Any] = {"preset": preset, "eef_key": key(eef_key), "object_key": key(object_key),
+                              "joint_key": key(joint_key), "image_keys": parse_keys(image_keys),
+                              "latent_keys": parse_keys(latent_keys), "cells": cells}
+        if action_limit != "default":
+            try:
+                kw["action_limit"] = None if action_limit.lower() == "none" else float(action_limit)
+            except ValueError:
+                raise ConfigError(f"--action-limit: expected a number or 'none', got '{action_limit}'") from None
+        try:
+            cfg = ReportConfig(**kw)
+        except ValueError as exc:
+            err = exc.errors()[0] if hasattr(exc, "errors") else {"loc": ["?"], "msg": str(exc)}
+            raise ConfigError(f"--{str(err['loc'][0]).replace('_', '-')}: {err['msg']}") from None
+        with progress() as bar:
+            task_id = bar.add_task("report", total=None)
+            res = build_report(store, report, where=where, compare=compare, config=cfg,
+                               progress=lambda stage, done, total: bar.update(
+                                   task_id, description=stage, completed=done, total=total))
+        sides = res.numbers["sides"]
+        d = {"html": str(res.html), "json": str(res.json), "pngs": [str(p) for p in res.pngs],
+             "seconds": round(res.seconds, 2),
+             "sides": [{"label": s["label"], "episodes": s["composition"]["episodes"],
+                        "frames": s["composition"]["frames"], "outliers": len(s["outliers"]), "notes": s["notes"]}
+                       for s in sides]}
         if json_out:
-            print_json(summary)
+            print_json(d)
         else:
-            render_summary(summary)
+            for s in d["sides"]:
+                console.print(f"{s['label']}: {s['episodes']} episodes, {s['frames']} frames, {s['outliers']} outliers"
+                              + "".join(f"\n  note: {n}" for n in s["notes"]))
+            console.print(f"report written to {res.html} ({len(res.pngs)} figures, numbers in {res.json.name}) "
+                          f"in {res.seconds:.1f} s")
 
     @app.command("log")
     def log_cmd(
