@@ -30,6 +30,7 @@ COMMAND_MODULES = [
     "ldp_data.cli.eval_cmds",
     "ldp_data.cli.aloha",
     "ldp_data.cli.teleop",
+    "ldp_data.cli.sim",
     "ldp_data.cli.interop",
 ]
 

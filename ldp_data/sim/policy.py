@@ -65,7 +65,7 @@ BUILTIN = ("scripted", "scripted-noisy", "random")
 def make_policy(name: str, env_name: str, perturbation: Perturbation | None = None, spec: Any = None) -> Any:
     """A policy by name: ``scripted``, ``scripted-noisy``, ``random`` or ``module:Class``."""
     if name == "scripted":
-        return expert_for(env_name, perturbation if perturbation is not None else None)
+        return expert_for(env_name, perturbation)
     if name == "scripted-noisy":
         return expert_for(env_name, perturbation if perturbation is not None else Perturbation.noisy_default())
     if name == "random":
