@@ -279,3 +279,19 @@ def test_image_fast_path_is_plain_zarr(store_path: Path, fpc: int, shard: int, c
     for i in np.random.default_rng(0).permutation(len(want)):
         np.testing.assert_array_equal(st.read_frame("obs/agentview_image", int(i)), want[i])
     np.testing.assert_array_equal(st.read_episode(3)["obs/agentview_image"], eps[2].streams["obs/agentview_image"])
+
+
+def test_reader_survives_a_writer_replacing_its_shard(store_path: Path) -> None:
+    """A reader that reopens a shard file after a writer replaced it re-reads its index."""
+    from ldp_data.store._direct import DirectReader
+
+    first = make_episode(5, seed=0)
+    with Store.create(store_path, frames_per_chunk=4, steps_per_shard=8) as st, st.operation("t"):
+        st.append_episode(first)
+    reader_store = Store.open(store_path)
+    reader = DirectReader(reader_store.array("obs/agentview_image"), store_path, open_files=0)
+    np.testing.assert_array_equal(reader.row(4), first.streams["obs/agentview_image"][4])
+    with Store.open(store_path, mode="a") as st, st.operation("t"):
+        st.append_episode(make_episode(2, seed=1))  # re-encodes the partly filled chunk holding row 4
+    reader._last = None
+    np.testing.assert_array_equal(reader.row(4), first.streams["obs/agentview_image"][4])

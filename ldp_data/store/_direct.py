@@ -126,16 +126,17 @@ def _atomic_write(path: Path, parts: list[bytes]) -> None:
 class DirectReader:
     """Random access to rows of one local array (images: one ``pread`` per frame)."""
 
-    def __init__(self, arr: zarr.Array, local_root: Path, cache_files: int = 64) -> None:
+    def __init__(self, arr: zarr.Array, local_root: Path, open_files: int = 256) -> None:
         self.lay = _Layout(arr, local_root)
-        self._files: OrderedDict[int, tuple[int, np.ndarray | None]] = OrderedDict()  # file -> (fd, index)
-        self._cache_files = cache_files
+        self._fds: OrderedDict[int, int] = OrderedDict()  # file number -> open descriptor (LRU)
+        self._indexes: dict[int, tuple[int, np.ndarray | None]] = {}  # file -> (inode, shard index), kept
+        self._open_files = open_files
         self._last: tuple[int, np.ndarray] | None = None  # (chunk number, decoded rows)
 
     def close(self) -> None:
-        for fd, _ in self._files.values():
+        for fd in self._fds.values():
             os.close(fd)
-        self._files.clear()
+        self._fds.clear()
 
     def __del__(self) -> None:
         try:
@@ -144,25 +145,28 @@ class DirectReader:
             pass
 
     def _file(self, k: int) -> tuple[int, np.ndarray | None] | None:
-        hit = self._files.get(k)
-        if hit is not None:
-            self._files.move_to_end(k)
-            return hit
+        fd = self._fds.get(k)
+        if fd is not None:
+            self._fds.move_to_end(k)
+            return fd, self._indexes[k][1]
         path = self.lay.file_for(k)
         try:
             fd = os.open(path, os.O_RDONLY)
         except FileNotFoundError:
             return None
-        index = None
-        if self.lay.sharded:
-            n = self.lay.chunks_per_file * 16 + 4
-            size = os.fstat(fd).st_size
-            index = _parse_index(os.pread(fd, n, max(size - n, 0)), self.lay.chunks_per_file, path)
-        self._files[k] = (fd, index)
-        if len(self._files) > self._cache_files:
-            _, (old_fd, _) = self._files.popitem(last=False)
+        st = os.fstat(fd)
+        cached = self._indexes.get(k)
+        if cached is None or cached[0] != st.st_ino:  # a writer may have replaced the file since
+            index = None
+            if self.lay.sharded:
+                n = self.lay.chunks_per_file * 16 + 4
+                index = _parse_index(os.pread(fd, n, max(st.st_size - n, 0)), self.lay.chunks_per_file, path)
+            self._indexes[k] = (st.st_ino, index)
+        self._fds[k] = fd
+        if len(self._fds) > self._open_files:
+            _, old_fd = self._fds.popitem(last=False)
             os.close(old_fd)
-        return fd, index
+        return fd, self._indexes[k][1]
 
     def _chunk(self, c: int) -> np.ndarray | None:
         if self._last is not None and self._last[0] == c:
