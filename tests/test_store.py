@@ -289,9 +289,10 @@ def test_reader_survives_a_writer_replacing_its_shard(store_path: Path) -> None:
     with Store.create(store_path, frames_per_chunk=4, steps_per_shard=8) as st, st.operation("t"):
         st.append_episode(first)
     reader_store = Store.open(store_path)
-    reader = DirectReader(reader_store.array("obs/agentview_image"), store_path, open_files=0)
+    reader = DirectReader(reader_store.array("obs/agentview_image"), store_path, open_files=1)
     np.testing.assert_array_equal(reader.row(4), first.streams["obs/agentview_image"][4])
     with Store.open(store_path, mode="a") as st, st.operation("t"):
         st.append_episode(make_episode(2, seed=1))  # re-encodes the partly filled chunk holding row 4
+    reader.close()  # descriptors closed (as when evicted), indexes kept
     reader._last = None
     np.testing.assert_array_equal(reader.row(4), first.streams["obs/agentview_image"][4])

@@ -162,10 +162,10 @@ class DirectReader:
                 n = self.lay.chunks_per_file * 16 + 4
                 index = _parse_index(os.pread(fd, n, max(st.st_size - n, 0)), self.lay.chunks_per_file, path)
             self._indexes[k] = (st.st_ino, index)
-        self._fds[k] = fd
-        if len(self._fds) > self._open_files:
+        while self._fds and len(self._fds) >= max(self._open_files, 1):
             _, old_fd = self._fds.popitem(last=False)
             os.close(old_fd)
+        self._fds[k] = fd
         return fd, self._indexes[k][1]
 
     def _chunk(self, c: int) -> np.ndarray | None:
