@@ -184,7 +184,7 @@ def evaluate(
     try:
         op = store.operation("eval", {"run": str(run), "env": env_name, "episodes": opts.episodes}) if store else None
         ctx = op if op is not None else _Null()
-        with ctx:
+        with ctx as rec:
             for att in iter_attempts(opts, workers):
                 per.append({"seed": att.seed, "success": bool(att.success), "steps": att.length})
                 if on_attempt:
@@ -198,6 +198,9 @@ def evaluate(
                     ep.optimal = False if not att.success else ep.optimal
                     res = store.append_episode(ep)
                     written += 0 if res.duplicate else 1
+            if rec is not None:
+                rec.summary.update({"episodes": len(per), "successes": sum(p["success"] for p in per),
+                                    "written": written})
     except BaseException:
         if store is not None and before is not None:
             store.rollback(before)

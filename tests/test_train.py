@@ -127,3 +127,17 @@ def test_dp_baseline_trains_from_the_recipe(tiny_store: Path, tmp_path: Path) ->
     obs = {"agentview_image": np.zeros((64, 64, 3), np.uint8), "proprio": np.zeros(9, np.float32)}
     actions = policy.act(obs, sampler="ddim", num_inference_steps=2)
     assert actions.shape == (8, 7)
+
+
+def test_variants_with_the_same_vae_share_latents(tiny_store: Path, tmp_path: Path) -> None:
+    """LDP variants of one task train the same VAE (same data, seed, settings): the second run
+    finds its latents already in the store, as the paper shares one VAE per task."""
+    from ldp_models.training.pipeline import train
+
+    torch.set_num_threads(1)
+    train(_recipe(tiny_store, **{"train.seed": 9}), tmp_path / "afs")
+    n = len(Store.open(tiny_store).provenance())
+    other = Recipe.load(ROOT / "recipes" / "lift" / "tiny" / "ldp_actionfree.yaml",
+                        {"store": str(tiny_store), **FAST, "train.seed": 9})
+    train(other, tmp_path / "af")
+    assert len(Store.open(tiny_store).provenance()) == n  # no second "encode latents"

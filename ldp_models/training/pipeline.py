@@ -70,11 +70,13 @@ def _barrier() -> None:
         dist.barrier()
 
 
-def file_digest(path: Path) -> str:
+def weights_digest(model: torch.nn.Module) -> str:
+    """A hash of the weights alone (not the run's paths or optimiser), so two runs that trained
+    the same VAE on the same data share its latents."""
     h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
+    for name, t in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()[:16]
 
 
@@ -228,6 +230,7 @@ def train(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None = 
 
     # 1. VAE
     t0 = time.perf_counter()
+    torch.manual_seed(tr.seed)  # the same recipe seed gives the same initial weights
     vae = VAE(build_vae_config(recipe))
     frames = FrameSampler(recipe.store, data.vae, recipe.data.image_key, tr.vae_batch_size, seed=tr.seed)
 
@@ -244,7 +247,7 @@ def train(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None = 
     _barrier()
     vae.load_state_dict(load_checkpoint(vae_ck, dev)["model"])
     vae.to(dev)
-    digest = file_digest(vae_ck)
+    digest = weights_digest(vae)
 
     # 2. latents
     t0 = time.perf_counter()
@@ -265,6 +268,7 @@ def train(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None = 
 
     # 4. planner + IDM
     t0 = time.perf_counter()
+    torch.manual_seed(tr.seed + 1)
     planner, idm = build_models(recipe, obs_dim, action_dim)
     policy = LDPPolicy(planner, idm, vae=vae, normalizer=make_normalizer(stats),
                        config=LDPPolicyConfig(action_horizon=recipe.horizons.action,
@@ -360,6 +364,7 @@ def train_dp(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None
                                                          "ids": {"dp": episodes, "val": data.val}}, indent=1))
         (run / "stats.json").write_text(json.dumps(stats.to_json(), indent=1))
     tr = recipe.train
+    torch.manual_seed(tr.seed)
     model = DiffusionPolicy(dp_config(recipe, proprio_dim, action_dim), normalizer=dp_normalizer(stats))
     chunks = ChunkSampler(recipe.store, episodes, recipe.data.image_key, layout, stats, recipe.horizons.window - 1,
                           tr.batch_size, seed=tr.seed)
