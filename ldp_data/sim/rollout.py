@@ -23,6 +23,7 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -210,11 +211,16 @@ def _episode(opts: RolloutOptions, spec: EnvSpec, index: int, seed: int, rows: l
         task=task_name(spec.env_name),
         optimal=succeeded if (opts.success_optimal or not succeeded) else None,
         success=succeeded,
-        tags=sorted({"rollout", f"policy:{opts.policy}", *opts.tags}),
+        tags=sorted({"rollout", f"policy:{_policy_label(opts.policy)}", *opts.tags}),
         attrs=attrs,
         stream_info=info,
         terminal_obs=True,
     )
+
+
+def _policy_label(policy: str) -> str:
+    """``run:/some/dir/runs/x`` → ``run:x``: tags name the run, not this machine's paths."""
+    return f"run:{Path(policy[4:]).name}" if policy.startswith("run:") else policy
 
 
 def _render_attrs_for(spec: EnvSpec) -> dict[str, Any]:
