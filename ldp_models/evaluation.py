@@ -109,8 +109,14 @@ class DPRunPolicy:
         return out.cpu().numpy()
 
 
+def run_dir_of(path: str | Path) -> Path:
+    """A run directory, or a checkpoint inside one (``RUN/ldp/latest.pt``) → the run directory."""
+    p = Path(path)
+    return p.parent.parent if p.suffix == ".pt" else p
+
+
 def policy_from_run(run_dir: str | Path, device: str = "cpu", plan_dir: str | Path | None = None) -> Any:
-    run = Path(run_dir)
+    run = run_dir_of(run_dir)
     if (run / "ldp" / "latest.pt").exists():
         return LDPRunPolicy(run, device=device, plan_dir=plan_dir)
     if (run / "dp" / "latest.pt").exists():
@@ -163,7 +169,7 @@ def evaluate(
     from ldp_data.recipes import Recipe
     from ldp_data.sim.rollout import RolloutOptions, iter_attempts
 
-    run = Path(run_dir)
+    run = run_dir_of(run_dir)
     if not (run / "recipe.yaml").exists():
         raise ConfigError(f"{run}: not a training run directory (no recipe.yaml)")
     recipe = Recipe.model_validate(yaml.safe_load((run / "recipe.yaml").read_text()))

@@ -13,7 +13,7 @@ from ldp_data.cli._common import console, print_json
 def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
     @app.command("eval")
     def eval_cmd(
-        run: Annotated[Path, typer.Argument(help="Run directory written by 'ldp-data train'.")],
+        run: Annotated[Path, typer.Argument(help="Run directory written by 'ldp-data train' (or its ldp/latest.pt).")],
         env: Annotated[str | None, typer.Option("--env", help="Environment (default: the recipe's eval.env).")] = None,
         episodes: Annotated[int | None, typer.Option("--episodes", "-n", help="Episodes (default: the recipe's).")] = None,
         horizon: Annotated[int | None, typer.Option("--horizon", help="Steps per episode (default: the recipe's).")] = None,
