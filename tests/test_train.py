@@ -141,3 +141,24 @@ def test_variants_with_the_same_vae_share_latents(tiny_store: Path, tmp_path: Pa
                         {"store": str(tiny_store), **FAST, "train.seed": 9})
     train(other, tmp_path / "af")
     assert len(Store.open(tiny_store).provenance()) == n  # no second "encode latents"
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_eval_in_robosuite_writes_failures_back(tiny_store: Path, tmp_path: Path) -> None:
+    """A trained tiny run drives real robosuite Lift; its failed episode lands in the store."""
+    from ldp_models.evaluation import evaluate
+    from ldp_models.training.pipeline import train
+
+    torch.set_num_threads(1)
+    run = tmp_path / "run"
+    train(_recipe(tiny_store), run)
+    out = tmp_path / "evalstore.zarr"
+    with Store.create(out) as st:
+        res = evaluate(run, env="Lift", episodes=1, horizon=8, seed=3, store=st, keep="failures",
+                       plan_dir=tmp_path / "plans")
+    assert res.episodes == 1 and res.successes == 0 and res.ci95[1] > 0.5 and res.written_to_store == 1
+    rec = Store.open(out).episode(0)
+    assert rec.optimal is False and rec.has_actions and rec.success is False and "eval" in rec.tags
+    assert rec.length == 9 and any((tmp_path / "plans").glob("plan_*.png"))
+    assert (run / "eval").is_dir()
