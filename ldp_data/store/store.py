@@ -445,6 +445,7 @@ class Store:
                     start: int, stop: int, digest: str, valid: np.ndarray) -> None:
         n = stop - start
         writes = []
+        direct: list[tuple[DirectAppender, np.ndarray | None]] = []
         all_specs = {**self.info.streams, **new_specs}
         for name in all_specs:
             arr = self._data_array(name)
@@ -453,7 +454,7 @@ class Store:
                 arr.resize((_grow(arr.shape[0], stop, block), *arr.shape[1:]))
             appender = self._appender(name, arr)
             if appender is not None:
-                appender.append(streams.get(name), n)
+                direct.append((appender, streams.get(name)))
                 self._readers.pop(name, None)
                 continue
             if name in streams:
@@ -480,6 +481,15 @@ class Store:
             "task": ep.task, "quality": ep.quality or "", "tags": sorted(set(ep.tags)), "splits": {},
             "streams": sorted(ep.streams), "attrs": ep.attrs, "report": ep.report,
         }
+        # compression releases the GIL: the big (image) streams go on two threads
+        big = [d for d in direct if d[0].lay.chunk_nbytes >= 4096]
+        small = [d for d in direct if d[0].lay.chunk_nbytes < 4096]
+        for app, rows in small:
+            app.append(rows, n)
+        if len(big) > 1:
+            list(_pool().map(lambda d: d[0].append(d[1], n), big))
+        elif big:
+            big[0][0].append(big[0][1], n)
         writes.extend(self.table.big_writes(i, row))
         info = self.info.model_copy(deep=True)
         info.streams.update(new_specs)
@@ -652,6 +662,19 @@ class Store:
             arr[lo : lo + len(rows)] = rows
         self.add_stream_spec(name, spec)
         return spec
+
+
+_POOL: Any = None
+
+
+def _pool() -> Any:
+    """Two threads for compressing image streams concurrently (created on first use)."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ldp-compress")
+    return _POOL
 
 
 def _grow(capacity: int, needed: int, chunk: int) -> int:
