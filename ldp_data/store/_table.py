@@ -110,6 +110,10 @@ class Table:
             ingest=int(c["ingest"][i]),
         )
 
+    def get(self, i: int) -> EpisodeRecord:
+        """Row ``i``: from the cached list when built, else parsed alone (no full rebuild)."""
+        return self._records[i] if self._records is not None else self.record(i)
+
     def records(self) -> list[EpisodeRecord]:
         if self._records is None:
             self._records = [self.record(i) for i in range(self.n)]
@@ -165,10 +169,11 @@ class Table:
         for name, (_, fill) in COLUMNS.items():
             value = _encode(name, row.get(name, fill))
             col = self.cols[name]
-            if i >= col.shape[0]:
-                col = np.concatenate([col, np.empty((i + 1 - col.shape[0],), dtype=col.dtype)])
+            if i >= col.shape[0]:  # grow by half: appends stay amortised O(1); rows past n are unused
+                grown = np.empty((max(i + 1, col.shape[0] * 3 // 2 + 16),), dtype=col.dtype)
+                grown[: col.shape[0]] = col
+                col = self.cols[name] = grown
             col[i] = value
-            self.cols[name] = col
         self.n = max(self.n, i + 1)
         self._records = None
 

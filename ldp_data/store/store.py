@@ -322,7 +322,7 @@ class Store:
     def episode(self, ep_id: int) -> EpisodeRecord:
         if not 0 <= ep_id < self.n_episodes:
             raise EpisodeNotFoundError(f"{self.path}: no episode {ep_id} (store has {self.n_episodes})")
-        return self.table.records()[ep_id]
+        return self.table.get(ep_id)
 
     def episode_attrs(self, ep_id: int) -> dict[str, Any]:
         self.episode(ep_id)
