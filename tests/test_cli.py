@@ -105,3 +105,15 @@ def test_quickstart(tmp_path: Path) -> None:
     assert summary["splits"]["paper"] == {
         "action_free": {"episodes": 8, "frames": 328}, "expert": {"episodes": 3, "frames": 123},
         "suboptimal": {"episodes": 6, "frames": 246}, "val": {"episodes": 1, "frames": 41}}
+
+
+def test_usage_error_is_one_message_not_a_traceback():
+    """An unknown option prints click's usage message and exits 2 (typer vendors its own click)."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "ldp_data.cli", "rollout", "--no-such-option"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "No such option: --no-such-option" in r.stderr
+    assert "Traceback" not in r.stderr

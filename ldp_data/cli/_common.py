@@ -31,12 +31,28 @@ def run(app: typer.Typer) -> None:
         print("aborted", file=sys.stderr)
         sys.exit(1)
     except Exception as exc:  # click usage errors carry their own exit codes
+        if _is_usage_error(exc):
+            exc.show()  # type: ignore[attr-defined]
+            sys.exit(exc.exit_code)  # type: ignore[attr-defined]
+        raise
+
+
+def _is_usage_error(exc: BaseException) -> bool:
+    """A click usage error, from click itself or from the copy newer typer releases vendor."""
+    classes = []
+    try:
         import click
 
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
-        raise
+        classes.append(click.ClickException)
+    except ImportError:  # pragma: no cover - typer without click
+        pass
+    try:
+        from typer._click import exceptions as vendored  # typer >= 0.2x ships its own click
+
+        classes.append(vendored.ClickException)
+    except ImportError:
+        pass
+    return isinstance(exc, tuple(classes)) if classes else False
 
 
 def fail(message: str) -> None:
