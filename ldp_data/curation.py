@@ -220,12 +220,18 @@ def split_fractions(
 
 def split_paper(
     store: Store, name: str, *, expert: int, action_free: int = 0, suboptimal: int = 0, val: int = 0,
-    seed: int = 0, query: str | Query | None = None, dry_run: bool = False,
+    seed: int = 0, query: str | Query | None = None, dry_run: bool = False, pick: str = "random",
 ) -> SplitResult:
     """The paper's protocol: ``expert`` optimal episodes with actions, ``action_free`` other
     optimal episodes (disjoint from the experts; their actions are for the user to strip),
-    ``suboptimal`` non-optimal episodes with actions, and ``val`` held-out optimal episodes."""
+    ``suboptimal`` non-optimal episodes with actions, and ``val`` held-out optimal episodes.
+
+    ``pick='random'`` draws each part by a seeded shuffle; ``'first'`` takes the lowest ids in
+    order (experts, then val, action-free, suboptimal), as the original code's
+    ``train_n_episode_overfit`` keeps the first N demos."""
     _check_name(name)
+    if pick not in ("random", "first"):
+        raise ConfigError(f"--pick: expected random or first, got '{pick}'")
     for label_, n in (("--expert", expert), ("--action-free", action_free), ("--suboptimal", suboptimal), ("--val", val)):
         if n < 0:
             raise ConfigError(f"{label_} must be >= 0, got {n}")
@@ -239,11 +245,14 @@ def split_paper(
             f"split '{name}': asked for {expert} expert + {val} val = {expert + val} optimal episodes with actions, "
             f"the store has {len(optimal_act)}"
         )
-    experts = _ordered(optimal_act, seed)[:expert]
+    def order(rs: list[EpisodeRecord], k: int) -> list[EpisodeRecord]:
+        return sorted(rs, key=lambda r: r.id) if pick == "first" else _ordered(rs, seed + k)
+
+    experts = order(optimal_act, 0)[:expert]
     taken = {r.id for r in experts}
-    vals = [r for r in _ordered(optimal_act, seed + 1) if r.id not in taken][:val]
+    vals = [r for r in order(optimal_act, 1) if r.id not in taken][:val]
     taken |= {r.id for r in vals}
-    pool = [r for r in _ordered(optimal_any, seed + 2) if r.id not in taken]
+    pool = [r for r in order(optimal_any, 2) if r.id not in taken]
     if action_free > len(pool):
         raise QueryError(
             f"split '{name}': asked for {action_free} action-free episodes disjoint from the {expert} expert"
@@ -255,7 +264,7 @@ def split_paper(
         raise QueryError(
             f"split '{name}': asked for {suboptimal} suboptimal episodes with actions, the store has {len(subopt)}"
         )
-    sub = _ordered(subopt, seed + 3)[:suboptimal]
+    sub = order(subopt, 3)[:suboptimal]
     assignment = {r.id: "expert" for r in experts}
     assignment.update({r.id: "val" for r in vals})
     assignment.update({r.id: "action_free" for r in afree})
@@ -264,7 +273,7 @@ def split_paper(
     if not dry_run:
         _write_split(store, name, assignment, {"name": name, "protocol": "paper", "expert": expert,
                                                "action_free": action_free, "suboptimal": suboptimal,
-                                               "val": val, "seed": seed, "query": base.text}, result)
+                                               "val": val, "seed": seed, "pick": pick, "query": base.text}, result)
     return result
 
 

@@ -54,10 +54,17 @@ class PlannerSelection(Selection):
 
 
 class DataConfig(_Strict):
-    image_key: str = "obs/agentview_image"
+    image_key: str | None = Field(
+        "obs/agentview_image",
+        description="camera stream encoded by the VAE; null: a state-space recipe (no VAE, no cameras)")
     proprio_keys: list[str] = Field(
-        default_factory=lambda: ["obs/robot0_eef_pos", "obs/robot0_eef_quat", "obs/robot0_gripper_qpos"])
+        default_factory=lambda: ["obs/robot0_eef_pos", "obs/robot0_eef_quat", "obs/robot0_gripper_qpos"],
+        description="low-dim streams appended to the observation vector (state recipes add e.g. obs/object)")
     image_size: int = Field(64, ge=8)
+
+    @property
+    def state_space(self) -> bool:
+        return self.image_key is None
 
 
 class Horizons(_Strict):
@@ -86,6 +93,8 @@ class ModelSizes(_Strict):
     vae_norm_groups: int | None = Field(None, ge=1, description="VAE GroupNorm groups (paper: 32)")
     planner_down_dims: list[int] | None = Field(None, description="planner U-Net widths (paper: [256,512,1024]; ALOHA [512,1024,2048])")
     idm_blocks: int | None = Field(None, ge=1, description="IDM residual blocks (paper: 3; Can: 5)")
+    idm_hidden_dim: int | None = Field(None, ge=1, description="IDM width (paper: 256; tiny preset: 64)")
+    planner_step_embed_dim: int | None = Field(None, ge=1, description="planner diffusion-step embedding (paper: 256)")
 
 
 class TrainSettings(_Strict):
@@ -109,6 +118,7 @@ class EvalSettings(_Strict):
     seed: int = 0
     sampler: Literal["ddpm", "ddim"] = "ddim"
     ddim_steps: int = Field(10, ge=1)
+    ddim_eta: float = Field(0.0, ge=0.0, le=1.0, description="DDIM noise: 0 deterministic, 1 DDPM-like")
     workers: int = Field(1, ge=1)
 
 
@@ -221,18 +231,24 @@ def resolve(recipe: Recipe, store: Store) -> ResolvedData:
     if recipe.split and not any(recipe.split in r.splits for r in store.episodes()):
         raise ConfigError(f"recipe {name}: split: the store has no split '{recipe.split}' "
                           f"(make one with 'ldp-data split')")
-    if recipe.data.image_key not in specs:
-        raise ConfigError(f"recipe {name}: data.image_key: the store has no stream '{recipe.data.image_key}' "
-                          f"(it has {', '.join(s for s in specs if specs[s].kind == 'image') or 'no images'})")
-    img = specs[recipe.data.image_key]
-    if img.kind != "image":
-        raise ConfigError(f"recipe {name}: data.image_key: '{recipe.data.image_key}' is not an image stream")
-    if img.shape[0] != recipe.data.image_size or img.shape[1] != recipe.data.image_size:
-        raise ConfigError(f"recipe {name}: data.image_size: {recipe.data.image_size}, but the store's "
-                          f"{recipe.data.image_key} is {img.shape[0]}x{img.shape[1]} (re-ingest with --image-size)")
+    if recipe.data.image_key is not None:
+        if recipe.data.image_key not in specs:
+            raise ConfigError(f"recipe {name}: data.image_key: the store has no stream '{recipe.data.image_key}' "
+                              f"(it has {', '.join(s for s in specs if specs[s].kind == 'image') or 'no images'}; "
+                              "null makes a state-space recipe)")
+        img = specs[recipe.data.image_key]
+        if img.kind != "image":
+            raise ConfigError(f"recipe {name}: data.image_key: '{recipe.data.image_key}' is not an image stream")
+        if img.shape[0] != recipe.data.image_size or img.shape[1] != recipe.data.image_size:
+            raise ConfigError(f"recipe {name}: data.image_size: {recipe.data.image_size}, but the store's "
+                              f"{recipe.data.image_key} is {img.shape[0]}x{img.shape[1]} (re-ingest with --image-size)")
+    elif not recipe.data.proprio_keys:
+        raise ConfigError(f"recipe {name}: data: a state-space recipe (image_key null) needs proprio_keys")
     for k in recipe.data.proprio_keys:
         if k not in specs:
             raise ConfigError(f"recipe {name}: data.proprio_keys: the store has no stream '{k}'")
+        if specs[k].kind == "image":
+            raise ConfigError(f"recipe {name}: data.proprio_keys: '{k}' is an image stream, not a low-dim one")
     if "action" not in specs:
         raise ConfigError(f"recipe {name}: the store has no action stream: nothing can train the IDM")
 
@@ -251,7 +267,8 @@ def resolve(recipe: Recipe, store: Store) -> ResolvedData:
     idm_sub = [r for r in idm if r.optimal is not True]
     val = ([r for r in store.episodes() if recipe.split and r.splits.get(recipe.split) in recipe.val_parts]
            if recipe.split else [])
-    for label_, recs in (("vae", vae), ("planner", planner)):
+    roles = (("planner", planner),) if recipe.data.image_key is None else (("vae", vae), ("planner", planner))
+    for label_, recs in roles:
         if not recs:
             raise ConfigError(f"recipe {name}: {label_}: the selection is empty "
                               f"(where '{getattr(recipe, label_).where}', parts {getattr(recipe, label_).parts})")

@@ -328,12 +328,13 @@ class TransitionSampler(_StoreSampler):
 
 
 class ChunkSampler(_StoreSampler):
-    """Diffusion Policy batches: ``image`` (B, 3, H, W) in [-1, 1] and ``proprio`` (B, P) at t,
+    """Diffusion Policy batches: ``image`` (B, 3, H, W) in [-1, 1] (absent when ``image_key`` is
+    None: a state-space DP) and ``proprio`` (B, P) at t,
     ``action`` (B, horizon, A) for t..t+horizon-1, end padded by repeating the last valid action
     (``pad_mask`` marks it). Only steps with a valid action start a chunk."""
 
-    def __init__(self, store_path: str, episodes: Sequence[int], image_key: str, proprio: ObsLayout, stats: Stats,
-                 horizon: int, batch_size: int, seed: int = 0) -> None:
+    def __init__(self, store_path: str, episodes: Sequence[int], image_key: str | None, proprio: ObsLayout,
+                 stats: Stats, horizon: int, batch_size: int, seed: int = 0) -> None:
         super().__init__(store_path, batch_size, seed)
         if proprio.latent_key is not None:
             raise ConfigError("ChunkSampler: the proprio layout must not include a latent stream")
@@ -362,13 +363,15 @@ class ChunkSampler(_StoreSampler):
         pad = idx > last
         idx = np.minimum(idx, last)
         assert self.data.actions is not None
-        images = np.stack([self.store.read_frame(self.image_key, int(self.global_start[i])) for i in t])
-        return {
-            "image": torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0),
+        out = {
             "proprio": torch.from_numpy(self.data.obs[t]),
             "action": torch.from_numpy(self.data.actions[idx]),
             "pad_mask": torch.from_numpy(pad),
         }
+        if self.image_key is not None:  # None: a state-space DP (the low-dim vector alone)
+            images = np.stack([self.store.read_frame(self.image_key, int(self.global_start[i])) for i in t])
+            out["image"] = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0)
+        return out
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         rng = _stream_seed(self.seed)

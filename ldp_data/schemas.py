@@ -15,6 +15,7 @@ from ldp_data.interop.models import DPZarrAttrs, HFSidecar, LeRobotSidecar
 from ldp_data.models import EpisodeRecord, ProvenanceRecord, StoreInfo, StreamSpec
 from ldp_data.recipes import Recipe
 from ldp_data.sources.teleop.mapping import TeleopMapping
+from ldp_data.studies import Study
 
 SCHEMA_MODELS: dict[str, type[BaseModel]] = {
     "store-info": StoreInfo,
@@ -26,6 +27,7 @@ SCHEMA_MODELS: dict[str, type[BaseModel]] = {
     "interop-lerobot-sidecar": LeRobotSidecar,
     "interop-dp-zarr-attrs": DPZarrAttrs,
     "recipe": Recipe,
+    "study": Study,
 }
 
 SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"

@@ -53,7 +53,8 @@ class DPConfig(BaseModel):
     n_groups: int = 8
     mask_padding: bool = False
     diffusion: DiffusionConfig = DiffusionConfig()
-    image_key: str = "agentview_image"
+    image_key: str | None = "agentview_image"
+    """None: a state-space DP, conditioned on the low-dim vector alone (no image encoder)."""
     proprio_keys: list[str] = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
     action_key: str = "action"
 
@@ -162,10 +163,10 @@ class DiffusionPolicy(nn.Module):
         super().__init__()
         self.config = config or DPConfig()
         c = self.config
-        self.encoder = ImageEncoder(c)
+        self.encoder = ImageEncoder(c) if c.image_key is not None else None
         self.net = ConditionalUnet1D(
             input_dim=c.action_dim,
-            global_cond_dim=c.feature_dim + c.proprio_dim,
+            global_cond_dim=(c.feature_dim if self.encoder is not None else 0) + c.proprio_dim,
             down_dims=c.down_dims,
             step_embed_dim=c.diffusion_step_embed_dim,
             kernel_size=c.kernel_size,
@@ -175,7 +176,11 @@ class DiffusionPolicy(nn.Module):
         self.normalizer = normalizer or Normalizer()
         self._queue: deque[torch.Tensor] = deque()
 
-    def condition(self, image: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+    def condition(self, image: torch.Tensor | None, proprio: torch.Tensor) -> torch.Tensor:
+        if self.encoder is None:
+            return proprio
+        if image is None:
+            raise ConfigError("DP policy: this policy conditions on an image, but none was given")
         return torch.cat([self.encoder(VAE.preprocess(image)), proprio], dim=-1)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
@@ -186,7 +191,7 @@ class DiffusionPolicy(nn.Module):
         c = self.config
         if action.shape[1:] != (c.horizon, c.action_dim):
             raise ConfigError(f"DP batch: action: expected (B, {c.horizon}, {c.action_dim}), got {tuple(action.shape)}")
-        cond = self.condition(batch["image"], batch["proprio"])
+        cond = self.condition(batch.get("image"), batch["proprio"])
         noise = torch.randn_like(action)
         t = self.schedule.sample_timesteps(action.shape[0], action.device)
         pred = self.net(self.schedule.add_noise(action, noise, t), t, cond)
@@ -198,11 +203,12 @@ class DiffusionPolicy(nn.Module):
     @torch.no_grad()
     def sample(
         self,
-        image: torch.Tensor,
+        image: torch.Tensor | None,
         proprio: torch.Tensor,
         *,
         sampler: str | None = None,
         num_inference_steps: int | None = None,
+        eta: float | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """Normalised action chunks ``(B, horizon, A)``."""
@@ -213,6 +219,7 @@ class DiffusionPolicy(nn.Module):
             (cond.shape[0], c.horizon, c.action_dim),
             sampler=sampler,
             num_inference_steps=num_inference_steps,
+            eta=eta,
             generator=generator,
             device=cond.device,
             dtype=cond.dtype,
@@ -226,9 +233,11 @@ class DiffusionPolicy(nn.Module):
         """Raw observation dict (one frame) -> unnormalised actions ``(n_action_steps, A)``."""
         c = self.config
         dev = next(self.parameters()).device
-        if c.image_key not in obs:
-            raise ConfigError(f"DP policy: observation has no key {c.image_key!r} (has {sorted(obs)})")
-        image = torch.as_tensor(obs[c.image_key], device=dev).unsqueeze(0)
+        image = None
+        if c.image_key is not None:
+            if c.image_key not in obs:
+                raise ConfigError(f"DP policy: observation has no key {c.image_key!r} (has {sorted(obs)})")
+            image = torch.as_tensor(obs[c.image_key], device=dev).unsqueeze(0)
         parts = []
         for key in c.proprio_keys:
             if key not in obs:

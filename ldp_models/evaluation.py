@@ -34,7 +34,7 @@ class LDPRunPolicy:
         from ldp_models.training.pipeline import load_policy
 
         self.policy, self.recipe, self.stats = load_policy(run_dir, device=device)
-        self.image_key = _short(self.recipe.data.image_key)
+        self.image_key = _short(self.recipe.data.image_key) if self.recipe.data.image_key else None
         self.proprio_keys = [_short(k) for k in self.recipe.data.proprio_keys]
         self.plan_dir = Path(plan_dir) if plan_dir else None
         self._episode = -1
@@ -48,14 +48,29 @@ class LDPRunPolicy:
         self._chunk = 0
 
     def _vector(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
-        missing = [k for k in [self.image_key, *self.proprio_keys] if k not in obs]
-        if missing:
-            raise ConfigError(f"LDP policy: the env's observation lacks {missing} (has {sorted(obs)})")
+        return self._vectors([obs])[0]
+
+    def _vectors(self, batch: list[dict[str, np.ndarray]]) -> torch.Tensor:
+        """Raw observation vectors ``(B, D)``: VAE latent (image recipes) then the low-dim keys."""
+        keys = ([self.image_key] if self.image_key else []) + self.proprio_keys
+        for obs in batch:
+            missing = [k for k in keys if k not in obs]
+            if missing:
+                raise ConfigError(f"LDP policy: the env's observation lacks {missing} (has {sorted(obs)})")
         dev = self.policy.device
-        img = torch.as_tensor(np.ascontiguousarray(obs[self.image_key]), device=dev).unsqueeze(0)
-        z = self.policy.vae.latent_vector(img)  # type: ignore[union-attr]
-        prop = [torch.as_tensor(np.asarray(obs[k], np.float32), device=dev).reshape(1, -1) for k in self.proprio_keys]
-        return torch.cat([z, *prop], dim=1)[0]
+        parts = []
+        if self.image_key:
+            img = torch.as_tensor(np.stack([np.ascontiguousarray(o[self.image_key]) for o in batch]), device=dev)
+            parts.append(self.policy.vae.latent_vector(img))  # type: ignore[union-attr]
+        for k in self.proprio_keys:
+            parts.append(torch.as_tensor(np.stack([np.asarray(o[k], np.float32).reshape(-1) for o in batch]),
+                                         device=dev))
+        return torch.cat(parts, dim=1)
+
+    @torch.no_grad()
+    def act_batch(self, batch: list[dict[str, np.ndarray]]) -> np.ndarray:
+        """Action chunks ``(B, H_a, A)`` for the observations of ``B`` envs at once."""
+        return self.policy.act(self._vectors(batch)).cpu().numpy()
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -70,7 +85,7 @@ class LDPRunPolicy:
         from PIL import Image
 
         plan = self.policy.last_plan  # (1, H_p, D), normalised
-        if plan is None:
+        if plan is None or self.policy.vae is None or self.image_key is None:
             return
         lat_dim = self.policy.vae.config.latent_dim  # type: ignore[union-attr]
         lo = torch.as_tensor(self.stats.obs_min[:lat_dim], device=plan.device)
@@ -90,7 +105,7 @@ class DPRunPolicy:
         from ldp_models.training.pipeline import load_dp_policy
 
         self.model, self.recipe, self.stats = load_dp_policy(run_dir, device=device)
-        self.image_key = _short(self.recipe.data.image_key)
+        self.image_key = _short(self.recipe.data.image_key) if self.recipe.data.image_key else None
         self.proprio_keys = [_short(k) for k in self.recipe.data.proprio_keys]
         self._gen: torch.Generator | None = None
 
@@ -102,10 +117,23 @@ class DPRunPolicy:
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        prop = np.concatenate([np.asarray(obs[k], np.float32).reshape(-1) for k in self.proprio_keys])
+        return self.act_batch([obs])[0]
+
+    @torch.no_grad()
+    def act_batch(self, batch: list[dict[str, np.ndarray]]) -> np.ndarray:
+        """Action chunks ``(B, n_action_steps, A)`` for the observations of ``B`` envs at once."""
+        dev = next(self.model.parameters()).device
+        prop = torch.as_tensor(np.stack([np.concatenate([np.asarray(o[k], np.float32).reshape(-1)
+                                                         for k in self.proprio_keys]) for o in batch]), device=dev)
+        prop = self.model.normalizer.normalize("proprio", prop)
+        image = None
+        if self.image_key:
+            image = torch.as_tensor(np.stack([np.ascontiguousarray(o[self.image_key]) for o in batch]), device=dev)
         r = self.recipe.eval
-        out = self.model.act({self.image_key: np.ascontiguousarray(obs[self.image_key]), "proprio": prop},
-                             sampler=r.sampler, num_inference_steps=r.ddim_steps, generator=self._gen)
+        c = self.model.config
+        out = self.model.sample(image, prop, sampler=r.sampler, num_inference_steps=r.ddim_steps, eta=r.ddim_eta,
+                                generator=self._gen)[:, : c.n_action_steps]
+        out = self.model.normalizer.unnormalize(c.action_key, out)
         return out.cpu().numpy()
 
 
@@ -176,12 +204,12 @@ def evaluate(
     env_name = env or recipe.eval.env
     if not env_name:
         raise ConfigError(f"{run}: the recipe names no eval.env; pass --env")
-    camera = _short(recipe.data.image_key).removesuffix("_image")
+    camera = _short(recipe.data.image_key).removesuffix("_image") if recipe.data.image_key else None
     os.environ["LDP_DATA_PLAN_DIR"] = str(plan_dir) if plan_dir else ""
     opts = RolloutOptions(env=env_name, policy=f"run:{run.resolve()}", episodes=episodes or recipe.eval.episodes,
                           horizon=horizon or recipe.eval.horizon, seed=recipe.eval.seed if seed is None else seed,
                           keep="all" if video_dir else keep,  # type: ignore[arg-type]
-                          cameras=[camera], image_size=recipe.data.image_size, success_optimal=False,
+                          cameras=[camera] if camera else [], image_size=recipe.data.image_size, success_optimal=False,
                           tags=("eval", f"run:{run.name}"))
     t0 = time.perf_counter()
     per: list[dict[str, Any]] = []
@@ -198,7 +226,7 @@ def evaluate(
                 ep = att.episode
                 if ep is None:
                     continue
-                if video_dir:
+                if video_dir and camera:
                     _save_video(Path(video_dir), att.seed, att.success, ep.streams[f"obs/{camera}_image"])
                 if store is not None and (keep == "all" or (keep == "failures") != att.success):
                     ep.optimal = False if not att.success else ep.optimal
@@ -236,3 +264,181 @@ def _save_video(directory: Path, seed: int, success: bool, frames: np.ndarray) -
     directory.mkdir(parents=True, exist_ok=True)
     name = directory / f"seed{seed:05d}_{'success' if success else 'failure'}.gif"
     imageio.mimsave(name, list(frames), duration=0.05)
+
+
+# -- batched (lockstep) evaluation --------------------------------------------------------------
+
+@dataclass
+class SamplerChoice:
+    """How a policy samples at eval time: ``ddpm`` (every training step) or ``ddim`` with
+    ``steps`` and noise ``eta`` (0: deterministic; 1: DDPM-like noise at DDIM cost)."""
+
+    sampler: str = "ddim"
+    steps: int = 10
+    eta: float = 0.0
+
+    @property
+    def label(self) -> str:
+        return "ddpm100" if self.sampler == "ddpm" else f"ddim{self.steps}-eta{self.eta:g}"
+
+
+def apply_sampler(run_policy: Any, choice: SamplerChoice) -> None:
+    """Switch a loaded run policy (LDP or DP) to ``choice``."""
+    if choice.sampler not in ("ddpm", "ddim"):
+        raise ConfigError(f"sampler: expected ddpm or ddim, got '{choice.sampler}'")
+    if isinstance(run_policy, LDPRunPolicy):
+        c = run_policy.policy.config
+        c.planner_sampler = c.idm_sampler = choice.sampler
+        c.planner_steps = c.idm_steps = choice.steps
+        c.planner_eta = c.idm_eta = choice.eta
+    elif isinstance(run_policy, DPRunPolicy):
+        run_policy.recipe.eval.sampler = choice.sampler  # type: ignore[assignment]
+        run_policy.recipe.eval.ddim_steps = choice.steps
+        run_policy.recipe.eval.ddim_eta = choice.eta
+    else:
+        raise ConfigError(f"apply_sampler: not a run policy: {type(run_policy).__name__}")
+
+
+_ENV_POOL: dict[str, list[Any]] = {}
+
+
+def _env_pool(env_name: str, cameras: list[str], image_size: int, n: int) -> tuple[Any, list[Any]]:
+    """``n`` live envs of one spec, built once per process and reused (building costs seconds)."""
+    from ldp_data.sim.env import SimEnv, env_spec
+    from ldp_data.sim.rollout import MODEL_SEED
+
+    spec = env_spec(env_name, cameras, image_size)
+    key = f"{spec.env_name}|{','.join(cameras)}|{image_size}"
+    pool = _ENV_POOL.setdefault(key, [])
+    while len(pool) < n:
+        pool.append(SimEnv(spec, seed=MODEL_SEED))
+    return spec, pool[:n]
+
+
+def close_env_pool() -> None:
+    for pool in _ENV_POOL.values():
+        for env in pool:
+            env.close()
+    _ENV_POOL.clear()
+
+
+def evaluate_batched(
+    run_dir: str | Path, *, seeds: list[int], env: str | None = None, horizon: int | None = None,
+    sampler: SamplerChoice | None = None, parallel: int = 25, sample_seed: int = 0, store: Any = None,
+    keep: str = "failures", on_episode: Any = None,
+) -> EvalResult:
+    """Evaluate a run on the episodes ``seeds`` (env reset with each seed) with ``parallel`` envs
+    stepped in lockstep and ONE batched policy call per action chunk for all of them.
+
+    Same protocol as :func:`evaluate` (stop at the first successful step or the horizon; success
+    = any successful step), so the figures compare; the policy's sampling noise comes from one
+    generator seeded with ``sample_seed``, so a rerun gives the same result. With ``store`` the
+    ``keep`` episodes are appended (failures as suboptimal data).
+    """
+    import time
+
+    import yaml
+
+    from ldp_data.recipes import Recipe
+    from ldp_data.sim.policy import check_chunk
+    from ldp_data.sim.rollout import RolloutOptions, _episode
+
+    run = run_dir_of(run_dir)
+    if not (run / "recipe.yaml").exists():
+        raise ConfigError(f"{run}: not a training run directory (no recipe.yaml)")
+    if not seeds:
+        raise ConfigError("evaluate: no episode seeds")
+    if keep not in ("failures", "successes", "all"):
+        raise ConfigError(f"--keep: expected failures, successes or all, got '{keep}'")
+    recipe = Recipe.model_validate(yaml.safe_load((run / "recipe.yaml").read_text()))
+    env_name = env or recipe.eval.env
+    if not env_name:
+        raise ConfigError(f"{run}: the recipe names no eval.env; pass --env")
+    horizon = horizon or recipe.eval.horizon
+    camera = _short(recipe.data.image_key).removesuffix("_image") if recipe.data.image_key else None
+    cameras = [camera] if camera else []
+    policy = policy_from_run(run)
+    choice = sampler or SamplerChoice(recipe.eval.sampler, recipe.eval.ddim_steps, recipe.eval.ddim_eta)
+    apply_sampler(policy, choice)
+    gen = torch.Generator().manual_seed(sample_seed)
+    if isinstance(policy, LDPRunPolicy):
+        policy.policy._seed, policy.policy._generator = sample_seed, gen
+    else:
+        policy._gen = gen
+    spec, envs = _env_pool(env_name, cameras, recipe.data.image_size, min(parallel, len(seeds)))
+    opts = RolloutOptions(env=env_name, policy=f"run:{run.name}", episodes=len(seeds), horizon=horizon,
+                          keep=keep, cameras=cameras, image_size=recipe.data.image_size,  # type: ignore[arg-type]
+                          success_optimal=False, tags=("eval", f"run:{run.name}", f"sampler:{choice.label}"))
+    record = store is not None
+    t0 = time.perf_counter()
+    todo = list(enumerate(seeds))[::-1]
+    slots: list[dict[str, Any] | None] = [None] * len(envs)
+    results: dict[int, dict[str, Any]] = {}
+    written = 0
+    before = store.snapshot() if store is not None else None
+
+    def start(k: int) -> None:
+        if not todo:
+            slots[k] = None
+            return
+        index, seed = todo.pop()
+        e = envs[k]
+        obs = e.reset(seed=seed)
+        slot: dict[str, Any] = {"index": index, "seed": seed, "obs": obs, "t": 0, "success": [e.success()]}
+        if record:
+            slot.update(rows=[obs], states=[e.get_state()], actions=[], rewards=[])
+        slots[k] = slot
+
+    op = (store.operation("eval", {"run": run.name, "env": env_name, "episodes": len(seeds), "sampler": choice.label})
+          if store is not None else _Null())
+    try:
+        with op as rec:
+            for k in range(len(envs)):
+                start(k)
+            while any(s is not None for s in slots):
+                live = [k for k, s in enumerate(slots) if s is not None]
+                chunks = policy.act_batch([slots[k]["obs"] for k in live])  # type: ignore[index]
+                for k, chunk in zip(live, chunks, strict=True):
+                    s, e = slots[k], envs[k]
+                    assert s is not None
+                    done = False
+                    for a in check_chunk(chunk, e.action_dim, opts.policy, s["index"], s["t"]):
+                        obs, r, ok = e.step(a)
+                        s["obs"] = obs
+                        s["success"].append(ok)
+                        s["t"] += 1
+                        if record:
+                            s["actions"].append(a)
+                            s["rewards"].append(r)
+                            s["rows"].append(obs)
+                            s["states"].append(e.get_state())
+                        if ok or s["t"] >= horizon:
+                            done = True
+                            break
+                    if not done:
+                        continue
+                    success = bool(any(s["success"]))
+                    results[s["index"]] = {"seed": s["seed"], "success": success, "steps": s["t"]}
+                    if on_episode:
+                        on_episode(results[s["index"]])
+                    if record and (keep == "all" or (keep == "failures") != success):
+                        ep = _episode(opts, spec, s["index"], s["seed"], s["rows"], s["states"], s["actions"],
+                                      s["rewards"], s["success"], e)
+                        ep.optimal = False if not success else None
+                        res = store.append_episode(ep)
+                        written += 0 if res.duplicate else 1
+                    start(k)
+            if rec is not None:
+                rec.summary.update({"episodes": len(results), "successes": sum(r["success"] for r in results.values()),
+                                    "written": written})
+    except BaseException:
+        if store is not None and before is not None:
+            store.rollback(before)
+        raise
+    per = [results[i] for i in range(len(seeds))]
+    n = len(per)
+    succ = sum(p["success"] for p in per)
+    steps = [p["steps"] for p in per if p["success"]]
+    return EvalResult(env=spec.env_name, episodes=n, successes=succ, success_rate=succ / n,
+                      ci95=wilson(succ, n), steps_to_success=float(np.mean(steps)) if steps else None,
+                      seconds=time.perf_counter() - t0, written_to_store=written, per_episode=per)

@@ -134,6 +134,7 @@ class InverseDynamics(nn.Module):
         *,
         sampler: str | None = None,
         num_inference_steps: int | None = None,
+        eta: float | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """Actions ``(N, A)`` for the ``N`` pairs, all denoised together (normalised space)."""
@@ -142,6 +143,7 @@ class InverseDynamics(nn.Module):
             (s.shape[0], self.config.action_dim),
             sampler=sampler,
             num_inference_steps=num_inference_steps,
+            eta=eta,
             generator=generator,
             device=s.device,
             dtype=s.dtype,

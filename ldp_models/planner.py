@@ -210,6 +210,7 @@ class LatentPlanner(nn.Module):
         *,
         sampler: str | None = None,
         num_inference_steps: int | None = None,
+        eta: float | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """Plans ``(B, H_p, D)`` for conditions ``obs (B, D)`` (normalised space)."""
@@ -219,6 +220,7 @@ class LatentPlanner(nn.Module):
             (obs.shape[0], c.horizon, c.obs_dim),
             sampler=sampler,
             num_inference_steps=num_inference_steps,
+            eta=eta,
             generator=generator,
             device=obs.device,
             dtype=obs.dtype,

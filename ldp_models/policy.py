@@ -46,6 +46,9 @@ class LDPPolicyConfig(BaseModel):
     """DDIM steps for the planner (DDPM always runs every training step)."""
     idm_sampler: str = Field("ddpm", pattern="^(ddpm|ddim)$")
     idm_steps: int = Field(10, ge=1)
+    planner_eta: float | None = Field(None, ge=0.0, le=1.0)
+    """DDIM noise for the planner (None: the schedule's default, 0 = deterministic)."""
+    idm_eta: float | None = Field(None, ge=0.0, le=1.0)
     alpha_planner: float = 1.0
     alpha_idm: float = 1.0
     seed: int | None = None
@@ -155,7 +158,7 @@ class LDPPolicy(nn.Module):
         c = self.config
         gen = self._sampling_generator(s0.device)
         plan = self.planner.sample(
-            s0, sampler=c.planner_sampler, num_inference_steps=c.planner_steps, generator=gen
+            s0, sampler=c.planner_sampler, num_inference_steps=c.planner_steps, eta=c.planner_eta, generator=gen
         )  # (B, H_p, D)
         self.last_plan = plan
         B, Ha, D = s0.shape[0], c.action_horizon, s0.shape[-1]
@@ -163,7 +166,7 @@ class LDPPolicy(nn.Module):
         s = states[:, :-1].reshape(B * Ha, D)
         s_next = states[:, 1:].reshape(B * Ha, D)
         actions = self.idm.sample(  # one batched call for every pair of every batch element
-            s, s_next, sampler=c.idm_sampler, num_inference_steps=c.idm_steps, generator=gen
+            s, s_next, sampler=c.idm_sampler, num_inference_steps=c.idm_steps, eta=c.idm_eta, generator=gen
         )
         return actions.reshape(B, Ha, -1)
 

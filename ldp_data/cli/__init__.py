@@ -28,6 +28,7 @@ COMMAND_MODULES = [
     "ldp_data.cli.store_cmds",
     "ldp_data.cli.train_cmds",
     "ldp_data.cli.eval_cmds",
+    "ldp_data.cli.study_cmds",
     "ldp_data.cli.aloha",
     "ldp_data.cli.teleop",
     "ldp_data.cli.sim",

@@ -150,6 +150,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         val_count: Annotated[int, typer.Option("--val-count", help="Paper protocol: held-out optimal episodes.")] = 0,
         strip: Annotated[bool, typer.Option("--strip-action-free", help="Paper protocol: also strip the action-free part's actions.")] = False,
         seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
+        pick: Annotated[str, typer.Option("--pick", help="Paper protocol: random (seeded) | first (lowest ids, as the original's train_n_episode_overfit).")] = "random",
         where: Annotated[str | None, typer.Option("--where", "-w", help="Only split episodes matching this query.")] = None,
         stratify: Annotated[str, typer.Option("--stratify", help="Comma-separated fields to stratify by.")] = "optimal,has_actions",
         dry_run: Annotated[bool, typer.Option("--dry-run", help="Show the counts; write nothing.")] = False,
@@ -160,6 +161,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         Examples:
           ldp-data split lift.zarr --name default --val 0.1 --seed 0
           ldp-data split lift.zarr --name paper --expert 3 --action-free 100 --suboptimal 500 --strip-action-free
+          ldp-data split lift.zarr --name first3 --expert 3 --action-free 100 --pick first --strip-action-free
         """
         from ldp_data.curation import LabelChange, label, split_fractions, split_paper
         from ldp_data.errors import ConfigError
@@ -170,7 +172,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         with Store.open(store, mode="r" if dry_run else "a", command="split") as st:
             if expert is not None:
                 res = split_paper(st, name, expert=expert, action_free=action_free, suboptimal=suboptimal,
-                                  val=val_count, seed=seed, query=where, dry_run=dry_run)
+                                  val=val_count, seed=seed, query=where, dry_run=dry_run, pick=pick)
                 if strip and not dry_run and res.parts.get("action_free"):
                     label(st, f"split:{name}=action_free", LabelChange(strip_actions=True))
             else:

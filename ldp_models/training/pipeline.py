@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -98,6 +99,10 @@ def build_models(recipe: Recipe, obs_dim: int, action_dim: int) -> tuple[LatentP
     i_over: dict[str, Any] = {"obs_dim": obs_dim, "action_dim": action_dim}
     if recipe.model.idm_blocks:
         i_over["n_blocks"] = recipe.model.idm_blocks
+    if recipe.model.idm_hidden_dim:
+        i_over["hidden_dim"] = recipe.model.idm_hidden_dim
+    if recipe.model.planner_step_embed_dim:
+        p_over["diffusion_step_embed_dim"] = recipe.model.planner_step_embed_dim
     preset = recipe.model.size
     return LatentPlanner(PlannerConfig.preset(preset, **p_over)), InverseDynamics(IDMConfig.preset(preset, **i_over))
 
@@ -181,44 +186,64 @@ def encode_latents(recipe: Recipe, store_path: str, vae: VAE, digest: str, episo
 
 
 @torch.no_grad()
-def heldout_metrics(recipe: Recipe, store_path: str, vae: VAE, policy: LDPPolicy, layout: ObsLayout,
+def heldout_metrics(recipe: Recipe, store_path: str, vae: VAE | None, policy: LDPPolicy, layout: ObsLayout,
                     stats: Stats, data: ResolvedData, seed: int = 0, n: int = 256) -> dict[str, float]:
-    """MSEs on the validation episodes (or, with none, on training expert data, marked as such)."""
+    """MSEs on the validation episodes (or, with none, on training expert data, marked as such).
+
+    ``planner_repeat_mse`` is the "repeat the current state" baseline on the same windows: a
+    planner whose ``planner_forecast_mse`` is not below it has not learned to forecast."""
     out: dict[str, float] = {}
     with Store.open(store_path) as st:
         val_expert = [i for i in data.val if st.episode(i).optimal is True]
     eval_eps = val_expert or data.idm_optimal
     out["heldout"] = float(bool(val_expert))
     rng = np.random.default_rng(seed)
-    device = next(vae.parameters()).device
-    frames = FrameSampler(store_path, eval_eps, recipe.data.image_key, batch_size=min(n, 128), seed=seed).sample(rng)
-    x = frames["image"].to(device)
-    mean, _ = vae.encode(x)
-    out["vae_recon_mse"] = float(torch.mean((vae.decode(mean) - x) ** 2))
+    device = policy.device
+    if vae is not None and recipe.data.image_key is not None:
+        frames = FrameSampler(store_path, eval_eps, recipe.data.image_key, batch_size=min(n, 128), seed=seed).sample(rng)
+        x = frames["image"].to(device)
+        mean, _ = vae.encode(x)
+        out["vae_recon_mse"] = float(torch.mean((vae.decode(mean) - x) ** 2))
     w = WindowSampler(store_path, eval_eps, layout, stats, recipe.horizons.window, batch_size=n, seed=seed).sample(rng)
     gen = torch.Generator(device=device).manual_seed(seed)
-    plan = policy.planner.sample(w["obs"].to(device), sampler="ddim", num_inference_steps=10, generator=gen)
+    ev = recipe.eval  # the sampler the policy is evaluated with
+    plan = policy.planner.sample(w["obs"].to(device), sampler=ev.sampler, num_inference_steps=ev.ddim_steps,
+                                 eta=ev.ddim_eta, generator=gen)
     valid = (~w["pad_mask"]).to(device).unsqueeze(-1).float()
-    err = ((plan - w["future"].to(device)) ** 2 * valid).sum() / (valid.sum() * plan.shape[-1])
+    future = w["future"].to(device)
+    err = ((plan - future) ** 2 * valid).sum() / (valid.sum() * plan.shape[-1])
     out["planner_forecast_mse"] = float(err)
+    repeat = w["obs"].to(device).unsqueeze(1).expand_as(future)
+    out["planner_repeat_mse"] = float(((repeat - future) ** 2 * valid).sum() / (valid.sum() * plan.shape[-1]))
+    first = valid[:, 0].squeeze(-1) > 0  # the first planned step alone (what H_a = 1 would execute)
+    out["planner_first_step_mse"] = float(((plan[:, 0] - future[:, 0]) ** 2).mean(-1)[first].mean()) if first.any() else float("nan")
+    if out["planner_forecast_mse"] >= out["planner_repeat_mse"]:
+        warnings.warn(f"recipe {recipe.name}: the planner's held-out forecast MSE {out['planner_forecast_mse']:.4f} is "
+                      f"not below the repeat-the-current-state baseline {out['planner_repeat_mse']:.4f}: it has "
+                      "not learned to forecast (more steps, a different lr, or see docs/training.md)", stacklevel=2)
     tr = TransitionSampler(store_path, eval_eps, [], layout, stats, batch_size=n, optimal_fraction=1.0,
                            seed=seed).sample(rng)
-    act = policy.idm.sample(tr["s"].to(device), tr["s_next"].to(device), sampler="ddim",
-                            num_inference_steps=10, generator=gen)
+    act = policy.idm.sample(tr["s"].to(device), tr["s_next"].to(device), sampler=ev.sampler,
+                            num_inference_steps=ev.ddim_steps, eta=ev.ddim_eta, generator=gen)
     out["idm_action_mse"] = float(torch.mean((act - tr["action"].to(device)) ** 2))
     return out
 
 
 def train(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None = None,
           device: str = "auto") -> RunResult:
-    """Run every stage of ``recipe``; resumable: rerun with the same ``run_dir`` to continue."""
+    """Run every stage of ``recipe``; resumable: rerun with the same ``run_dir`` to continue.
+
+    A state-space recipe (``data.image_key: null``) has no VAE stage: the planner diffuses the
+    normalised low-dim observation vectors and the IDM maps pairs of them to actions."""
     if recipe.method == "dp":
         return train_dp(recipe, run_dir, progress=progress, device=device)
     run = Path(run_dir)
     master = _rank() == 0
+    state_space = recipe.data.image_key is None
     with Store.open(recipe.store) as st:
         data = resolve(recipe, st)
-        layout = ObsLayout(latent_key=latent_key_for(recipe.data.image_key), proprio_keys=list(recipe.data.proprio_keys))
+        layout = ObsLayout(latent_key=None if state_space else latent_key_for(recipe.data.image_key),
+                           proprio_keys=list(recipe.data.proprio_keys))
         action_dim = st.stream_specs["action"].shape[0]
     if master:
         run.mkdir(parents=True, exist_ok=True)
@@ -228,34 +253,38 @@ def train(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None = 
     tr = recipe.train
     dev = pick_device(device)
 
-    # 1. VAE
-    t0 = time.perf_counter()
-    torch.manual_seed(tr.seed)  # the same recipe seed gives the same initial weights
-    vae = VAE(build_vae_config(recipe))
-    frames = FrameSampler(recipe.store, data.vae, recipe.data.image_key, tr.vae_batch_size, seed=tr.seed)
+    vae: VAE | None = None
+    if not state_space:
+        # 1. VAE
+        t0 = time.perf_counter()
+        torch.manual_seed(tr.seed)  # the same recipe seed gives the same initial weights
+        vae = VAE(build_vae_config(recipe))
+        frames = FrameSampler(recipe.store, data.vae, recipe.data.image_key, tr.vae_batch_size, seed=tr.seed)
 
-    def vae_batches(start: int) -> Iterator[Any]:
-        frames.seed = tr.seed * 1000 + start
-        return iter(frames)
+        def vae_batches(start: int) -> Iterator[Any]:
+            frames.seed = tr.seed * 1000 + start
+            return iter(frames)
 
-    vae_cfg = TrainConfig(out_dir=str(run / "vae"), max_steps=tr.vae_steps, lr=tr.lr, warmup_steps=min(tr.warmup_steps, tr.vae_steps // 10),
-                          log_every=tr.log_every, checkpoint_every=tr.checkpoint_every, eval_every=0,
-                          seed=tr.seed, device=device, keep_checkpoints=False)
-    train_loop(vae, _stream(vae_batches, "vae", tr.vae_steps, progress), vae_cfg)
-    timings["vae_s"] = time.perf_counter() - t0
-    vae_ck = run / "vae" / "latest.pt"
-    _barrier()
-    vae.load_state_dict(load_checkpoint(vae_ck, dev)["model"])
-    vae.to(dev)
-    digest = weights_digest(vae)
+        vae_cfg = TrainConfig(out_dir=str(run / "vae"), max_steps=tr.vae_steps, lr=tr.lr,
+                              warmup_steps=min(tr.warmup_steps, tr.vae_steps // 10),
+                              log_every=tr.log_every, checkpoint_every=tr.checkpoint_every, eval_every=0,
+                              seed=tr.seed, device=device, keep_checkpoints=False)
+        train_loop(vae, _stream(vae_batches, "vae", tr.vae_steps, progress), vae_cfg)
+        timings["vae_s"] = time.perf_counter() - t0
+        vae_ck = run / "vae" / "latest.pt"
+        _barrier()
+        vae.load_state_dict(load_checkpoint(vae_ck, dev)["model"])
+        vae.to(dev)
+        digest = weights_digest(vae)
 
-    # 2. latents
-    t0 = time.perf_counter()
-    needed = sorted(set(data.vae) | set(data.planner) | set(data.idm_optimal) | set(data.idm_suboptimal) | set(data.val))
-    if master:
-        encode_latents(recipe, recipe.store, vae, digest, needed, progress)
-    _barrier()
-    timings["latents_s"] = time.perf_counter() - t0
+        # 2. latents
+        t0 = time.perf_counter()
+        needed = sorted(set(data.vae) | set(data.planner) | set(data.idm_optimal) | set(data.idm_suboptimal)
+                        | set(data.val))
+        if master:
+            encode_latents(recipe, recipe.store, vae, digest, needed, progress)
+        _barrier()
+        timings["latents_s"] = time.perf_counter() - t0
 
     # 3. normalisation from training episodes only
     with Store.open(recipe.store) as st:
@@ -307,21 +336,27 @@ def train(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None = 
 def load_policy(run_dir: str | Path, device: str = "auto") -> tuple[LDPPolicy, Recipe, Stats]:
     """The trained LDP policy of a run directory (VAE, planner, IDM, normalisation)."""
     run = Path(run_dir)
-    for f in ("recipe.yaml", "stats.json", "vae/latest.pt", "ldp/latest.pt"):
+    if not (run / "recipe.yaml").exists():
+        raise ConfigError(f"{run}: not a finished training run (recipe.yaml is missing)")
+    recipe = Recipe.model_validate(yaml.safe_load((run / "recipe.yaml").read_text()))
+    needed = ("stats.json", "ldp/latest.pt") + (() if recipe.data.image_key is None else ("vae/latest.pt",))
+    for f in needed:
         if not (run / f).exists():
             raise ConfigError(f"{run}: not a finished training run ({f} is missing)")
-    recipe = Recipe.model_validate(yaml.safe_load((run / "recipe.yaml").read_text()))
     stats = Stats.from_json(json.loads((run / "stats.json").read_text()))
     dev = pick_device(device)
-    vae = VAE(build_vae_config(recipe))
-    vae.load_state_dict(load_checkpoint(run / "vae" / "latest.pt", dev)["model"])
+    vae: VAE | None = None
+    if recipe.data.image_key is not None:
+        vae = VAE(build_vae_config(recipe))
+        vae.load_state_dict(load_checkpoint(run / "vae" / "latest.pt", dev)["model"])
     obs_dim = len(stats.obs_min)
     planner, idm = build_models(recipe, obs_dim, len(stats.action_min))
     policy = LDPPolicy(planner, idm, vae=vae, normalizer=make_normalizer(stats),
                        config=LDPPolicyConfig(action_horizon=recipe.horizons.action, obs_keys=["obs"],
                                               latent_key="obs", planner_sampler=recipe.eval.sampler,
                                               idm_sampler=recipe.eval.sampler, planner_steps=recipe.eval.ddim_steps,
-                                              idm_steps=recipe.eval.ddim_steps, seed=recipe.eval.seed))
+                                              idm_steps=recipe.eval.ddim_steps, planner_eta=recipe.eval.ddim_eta,
+                                              idm_eta=recipe.eval.ddim_eta, seed=recipe.eval.seed))
     _Joint(policy).load_state_dict(load_checkpoint(run / "ldp" / "latest.pt", dev)["model"])
     return policy.to(dev).eval(), recipe, stats
 
@@ -334,7 +369,7 @@ def dp_config(recipe: Recipe, proprio_dim: int, action_dim: int) -> DPConfig:
     return DPConfig.preset(
         recipe.model.size, action_dim=action_dim, proprio_dim=proprio_dim, image_size=recipe.data.image_size,
         horizon=recipe.horizons.window - 1, n_action_steps=recipe.horizons.action,
-        image_key=_short(recipe.data.image_key), proprio_keys=["proprio"])
+        image_key=_short(recipe.data.image_key) if recipe.data.image_key else None, proprio_keys=["proprio"])
 
 
 def dp_normalizer(stats: Stats) -> Normalizer:
