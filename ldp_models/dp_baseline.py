@@ -52,6 +52,8 @@ class DPConfig(BaseModel):
     kernel_size: int = 5
     n_groups: int = 8
     mask_padding: bool = False
+    full_res_skip: bool = False
+    """Feed the UNet's full-resolution skip to its output (see PlannerConfig.full_res_skip)."""
     diffusion: DiffusionConfig = DiffusionConfig()
     image_key: str | None = "agentview_image"
     """None: a state-space DP, conditioned on the low-dim vector alone (no image encoder)."""
@@ -171,6 +173,7 @@ class DiffusionPolicy(nn.Module):
             step_embed_dim=c.diffusion_step_embed_dim,
             kernel_size=c.kernel_size,
             n_groups=c.n_groups,
+            full_res_skip=c.full_res_skip,
         )
         self.schedule = NoiseSchedule(c.diffusion)
         self.normalizer = normalizer or Normalizer()

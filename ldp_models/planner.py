@@ -35,6 +35,9 @@ class PlannerConfig(BaseModel):
     n_groups: int = 8
     mask_padding: bool = False
     """Exclude padded future steps from the loss (the original averages over all of them)."""
+    full_res_skip: bool = False
+    """Also feed the full-resolution skip to the output (DP's UNet drops it; narrow planners
+    cannot pass every input value through the half-resolution path: docs/training.md)."""
     diffusion: DiffusionConfig = DiffusionConfig()
 
     @model_validator(mode="after")
@@ -103,6 +106,7 @@ class ConditionalUnet1D(nn.Module):
         step_embed_dim: int = 256,
         kernel_size: int = 5,
         n_groups: int = 8,
+        full_res_skip: bool = False,
     ) -> None:
         super().__init__()
         self.step_embed_dim = step_embed_dim
@@ -141,6 +145,9 @@ class ConditionalUnet1D(nn.Module):
                     ]
                 )
             )
+        # DP's UNet never reads its full-resolution skip: every input value reaches the output
+        # through the half-resolution path. ``full_res_skip`` joins it in before the last conv.
+        self.full_res = CondResBlock1D(2 * down_dims[0], down_dims[0], **blk) if full_res_skip else None
         self.final = nn.Sequential(
             Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
             nn.Conv1d(down_dims[0], input_dim, 1),
@@ -160,6 +167,8 @@ class ConditionalUnet1D(nn.Module):
         for res1, res2, upsample in self.up:
             h = torch.cat([h, skips.pop()], dim=1)
             h = upsample(res2(res1(h, cond), cond))
+        if self.full_res is not None:
+            h = self.full_res(torch.cat([h, skips.pop()], dim=1), cond)
         return self.final(h).transpose(1, 2)  # (B, T, C)
 
 
@@ -180,6 +189,7 @@ class LatentPlanner(nn.Module):
             step_embed_dim=c.diffusion_step_embed_dim,
             kernel_size=c.kernel_size,
             n_groups=c.n_groups,
+            full_res_skip=c.full_res_skip,
         )
         self.schedule = NoiseSchedule(c.diffusion)
 

@@ -16,6 +16,7 @@ vae:
 model:
   size: tiny
   planner_down_dims: [32, 64, 128]
+  planner_full_res_skip: true
   idm_blocks: 3
   idm_hidden_dim: 256
 train:

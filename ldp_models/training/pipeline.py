@@ -103,6 +103,8 @@ def build_models(recipe: Recipe, obs_dim: int, action_dim: int) -> tuple[LatentP
         i_over["hidden_dim"] = recipe.model.idm_hidden_dim
     if recipe.model.planner_step_embed_dim:
         p_over["diffusion_step_embed_dim"] = recipe.model.planner_step_embed_dim
+    if recipe.model.planner_full_res_skip:
+        p_over["full_res_skip"] = True
     preset = recipe.model.size
     return LatentPlanner(PlannerConfig.preset(preset, **p_over)), InverseDynamics(IDMConfig.preset(preset, **i_over))
 
@@ -369,7 +371,8 @@ def dp_config(recipe: Recipe, proprio_dim: int, action_dim: int) -> DPConfig:
     return DPConfig.preset(
         recipe.model.size, action_dim=action_dim, proprio_dim=proprio_dim, image_size=recipe.data.image_size,
         horizon=recipe.horizons.window - 1, n_action_steps=recipe.horizons.action,
-        image_key=_short(recipe.data.image_key) if recipe.data.image_key else None, proprio_keys=["proprio"])
+        image_key=_short(recipe.data.image_key) if recipe.data.image_key else None, proprio_keys=["proprio"],
+        full_res_skip=recipe.model.planner_full_res_skip)
 
 
 def dp_normalizer(stats: Stats) -> Normalizer:
