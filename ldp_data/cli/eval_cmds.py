@@ -23,17 +23,23 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         keep: Annotated[str, typer.Option("--keep", help="With --store: failures | successes | all.")] = "failures",
         video: Annotated[Path | None, typer.Option("--video", help="Save a GIF per episode here.")] = None,
         plans: Annotated[Path | None, typer.Option("--plans", help="Save decoded plan strips (LDP) here.")] = None,
+        parallel: Annotated[int, typer.Option("--parallel", help="Envs stepped in lockstep with one batched policy call per chunk (>1: the fast path; no --video/--plans).")] = 1,
+        sampler: Annotated[str | None, typer.Option("--sampler", help="ddpm | ddim (default: the recipe's eval.sampler; implies the batched path).")] = None,
+        ddim_steps: Annotated[int | None, typer.Option("--ddim-steps", help="DDIM steps (default: the recipe's).")] = None,
+        eta: Annotated[float | None, typer.Option("--eta", help="DDIM noise 0..1 (default: the recipe's eval.ddim_eta).")] = None,
         json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     ) -> None:
         """Evaluate a trained policy in simulation: success rate with a 95% CI, steps to success.
 
-        Example: ldp-data eval runs/lift-ldp-tiny --env Lift --episodes 20 --store lift.zarr --keep failures
+        Examples:
+          ldp-data eval runs/lift-ldp-tiny --env Lift --episodes 20 --store lift.zarr --keep failures
+          ldp-data eval runs/lift-afs-state --episodes 50 --seed 100000 --parallel 25 --sampler ddpm
         """
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
         from ldp_data.errors import ConfigError
         from ldp_data.store import Store
-        from ldp_models.evaluation import evaluate
+        from ldp_models.evaluation import SamplerChoice, evaluate, evaluate_batched, run_dir_of
 
         if keep not in ("failures", "successes", "all"):
             raise ConfigError(f"--keep: expected failures, successes or all, got '{keep}'")
@@ -44,13 +50,44 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
                 task = bar.add_task("eval", total=episodes, rate="")
                 wins = [0, 0]
 
-                def on_attempt(att: object) -> None:
-                    wins[0] += bool(getattr(att, "success", False))
+                def count(success: bool) -> None:
+                    wins[0] += bool(success)
                     wins[1] += 1
                     bar.update(task, advance=1, rate=f"success {wins[0]}/{wins[1]}")
 
-                result = evaluate(run, env=env, episodes=episodes, horizon=horizon, seed=seed, workers=workers,
-                                  store=st, keep=keep, video_dir=video, plan_dir=plans, on_attempt=on_attempt)
+                def on_attempt(att: object) -> None:
+                    count(bool(getattr(att, "success", False)))
+
+                if parallel > 1 or sampler or ddim_steps or eta is not None:
+                    if video or plans:
+                        raise ConfigError("--video/--plans need the one-env-per-episode path: drop --parallel "
+                                          "and the sampler options")
+                    import yaml
+
+                    from ldp_data.recipes import Recipe
+
+                    rcp = Recipe.model_validate(yaml.safe_load((run_dir_of(run) / "recipe.yaml").read_text())) \
+                        if (run_dir_of(run) / "recipe.yaml").exists() else None
+                    if rcp is None:
+                        raise ConfigError(f"{run}: not a training run directory (no recipe.yaml)")
+                    ev = rcp.eval
+                    choice = SamplerChoice(sampler or ev.sampler, ddim_steps or ev.ddim_steps,
+                                           ev.ddim_eta if eta is None else eta)
+                    n = episodes or ev.episodes
+                    first = ev.seed if seed is None else seed
+                    bar.update(task, total=n)
+                    result = evaluate_batched(run, seeds=list(range(first, first + n)), env=env, horizon=horizon,
+                                              sampler=choice, parallel=parallel, store=st, keep=keep,
+                                              on_episode=lambda d: count(d["success"]))
+                    out_dir = run_dir_of(run) / "eval"
+                    out_dir.mkdir(exist_ok=True)
+                    import json as _json
+
+                    (out_dir / f"{result.env}_seed{first}_n{n}_{choice.label}.json").write_text(
+                        _json.dumps(result.as_dict(), indent=1))
+                else:
+                    result = evaluate(run, env=env, episodes=episodes, horizon=horizon, seed=seed, workers=workers,
+                                      store=st, keep=keep, video_dir=video, plan_dir=plans, on_attempt=on_attempt)
         finally:
             if st is not None:
                 st.close()
