@@ -99,3 +99,23 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             console.print(f"{d['env']}: {d['successes']}/{d['episodes']} successes "
                           f"({100 * d['success_rate']:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%), "
                           f"steps to success {d['steps_to_success']}, {d['written_to_store']} episodes written")
+
+    @app.command("diagnose")
+    def diagnose_cmd(
+        run: Annotated[Path, typer.Argument(help="A finished LDP run directory.")],
+        windows: Annotated[int, typer.Option("--windows", help="Windows sampled per split.")] = 256,
+        json_out: Annotated[bool, typer.Option("--json", help="Print every figure as JSON.")] = False,
+    ) -> None:
+        """Why a planner does (not) learn: per-dimension statistics, epsilon error by noise level,
+        each sampler's forecast beside the repeat-the-current-state baseline.
+
+        Example: ldp-data diagnose runs/lift-afs-tiny
+        """
+        from ldp_models.diagnose import diagnose, render
+
+        d = diagnose(run, n=windows)
+        if json_out:
+            print_json(d)
+        else:
+            console.print(render(d), highlight=False, markup=False)
+
