@@ -69,7 +69,7 @@ def diagnose(run_dir: str | Path, *, n: int = 256, seed: int = 0) -> dict[str, A
             e = planner.net(planner.schedule.add_noise(fut, noise, t), t, obs)
             by_t[str(t0)] = round(float(((e - noise) ** 2).mean()), 4)
 
-        def mse(pred: torch.Tensor) -> float:
+        def mse(pred: torch.Tensor, fut: torch.Tensor = fut, valid: torch.Tensor = valid) -> float:
             return float(((pred - fut) ** 2 * valid).sum() / (valid.sum() * fut.shape[-1]))
 
         repeat = obs.unsqueeze(1).expand_as(fut)
