@@ -536,7 +536,14 @@ def create_app(config: ViewConfig) -> Starlette:
         yield
         view.close()
 
-    app = Starlette(routes=routes, middleware=middleware, lifespan=lifespan)
+    async def on_http_error(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, HttpError)
+        if request.url.path.startswith("/api/"):
+            return err(exc.status, exc.message)
+        return PlainTextResponse(exc.message, status_code=exc.status)
+
+    app = Starlette(routes=routes, middleware=middleware, lifespan=lifespan,
+                    exception_handlers={HttpError: on_http_error})
     app.state.view = view
     return TokenGate(app, config.token) if config.token else app  # type: ignore[return-value]
 
