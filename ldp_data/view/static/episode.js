@@ -250,6 +250,8 @@ document.addEventListener("keydown", ev => {
   else if (k === "ArrowRight" || k === ".") { ev.preventDefault(); setT(t + 1); }
   else if (k === "ArrowLeft" || k === ",") { ev.preventDefault(); setT(t - 1); }
   else if (k === " ") { ev.preventDefault(); togglePlay(); }
+  else if (k === "Home") { ev.preventDefault(); setT(0); }
+  else if (k === "End") { ev.preventDefault(); setT(length - 1); }
   else if (!ep.allow_label) return;
   else if (k === "1") sendLabel({optimal: true});
   else if (k === "2") sendLabel({optimal: false});
