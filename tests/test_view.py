@@ -84,7 +84,7 @@ def test_frames_are_pngs_that_change(ro):
 
 @pytest.mark.parametrize("path", [
     "/api/episodes/99", "/episode/99", "/api/episodes/99/frames/0", "/api/episodes/99/thumb",
-    "/api/episodes/0/frames/999", f"/api/episodes/0/frames/0?camera=nope",
+    "/api/episodes/0/frames/999", "/api/episodes/0/frames/0?camera=nope",
     "/api/episodes/abc", "/api/episodes/-1", "/api/episodes/..%2F..%2Fzarr.json",
     "/static/..%2Fapp.py", "/static/app.py", "/static/../app.py", "/static/%2e%2e/zarr.json",
     "/static/index.html", "/zarr.json", "/data/action/zarr.json",
@@ -252,3 +252,20 @@ def test_cli_errors_are_one_line(tmp_path):
     assert r.returncode == 1 and "--where and --save go with --rerun" in r.stderr
     r = run_cli("view", "--help")
     assert r.returncode == 0 and "Example" in r.stdout
+
+
+def test_score_columns_are_generic():
+    """Whatever ``score.<method>`` the store's records carry is listed, shown and sortable."""
+    from pydantic import create_model
+
+    from ldp_data.models import EpisodeRecord
+    from ldp_data.view.app import _sort_key, row_of, scores_of
+
+    scored = create_model("Scored", __base__=EpisodeRecord, scores=(dict, {}))
+    base = dict(start=0, length=3, source_kind="s", source_uri="u", source_key="k", content_hash="h",
+                optimal=None, has_actions=True)
+    recs = [scored(id=i, scores={"mi": v}, **base) for i, v in enumerate([0.5, float("nan"), 0.1])]
+    assert scores_of(recs[0]) == {"score.mi": 0.5} and row_of(recs[2])["scores"] == {"score.mi": 0.1}
+    assert [r.id for r in sorted(recs, key=_sort_key("score.mi"))] == [2, 0, 1]  # missing / NaN last
+    plain = EpisodeRecord(id=0, **base)
+    assert scores_of(plain) == {}

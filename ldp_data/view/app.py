@@ -21,6 +21,7 @@ files, sort fields) are looked up in fixed sets and never joined into a path.
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import json
 import os
@@ -76,16 +77,21 @@ class HttpError(Exception):
         self.message = message
 
 
+@functools.lru_cache(maxsize=8)
+def _score_fields(cls: type) -> tuple[str, ...]:
+    return tuple(k for k in getattr(cls, "model_fields", {}) if k == "scores" or k.startswith(("score.", "score_")))
+
+
 def scores_of(rec: EpisodeRecord) -> dict[str, Any]:
     """``score.<method>`` values of an episode, whatever way the record carries them (a
     ``scores`` mapping or flat ``score.*`` fields): shown generically."""
     out: dict[str, Any] = {}
-    d = rec.model_dump()
     extra = getattr(rec, "model_extra", None) or {}
-    for k, v in {**d, **extra}.items():
+    items = [(k, getattr(rec, k, None)) for k in _score_fields(type(rec))] + list(extra.items())
+    for k, v in items:
         if k == "scores" and isinstance(v, dict):
             out.update({f"score.{m}": s for m, s in v.items()})
-        elif k.startswith("score.") or k.startswith("score_"):
+        elif k.startswith(("score.", "score_")):
             out["score." + k[6:]] = v
     return out
 
@@ -413,8 +419,25 @@ def create_app(config: ViewConfig) -> Starlette:
 
     async def episode_page(request: Request) -> Response:
         st = view.store()
-        episode_or_404(st, request)
-        return page("episode.html")
+        rec = episode_or_404(st, request)
+        body, ctype = static["episode.html"]
+        specs = st.stream_specs
+        head = ""
+        cams = [s for s in rec.streams if s in specs and specs[s].kind == "image"]
+        if cams:  # the browser fetches the first frame while it parses the page
+            from urllib.parse import quote
+
+            href = f"/api/episodes/{rec.id}/frames/0?camera={quote(cams[0], safe='')}"
+            head += f'<link rel="preload" as="image" href="{href}">\n'
+        try:  # the episode's data inline: no second round trip before the first frame
+            recs, _, _ = _selection(st, request)
+            payload = {**episode_payload(st, rec, recs), "allow_label": config.allow_label}
+            data = json.dumps(payload).replace("<", "\\u003c")  # nothing in it can close the script
+            head += f'<script id="ep-data" type="application/json">{data}</script>\n'
+        except (HttpError, LdpError):
+            pass  # the page asks the API, which answers with the reason
+        body = body.replace(b"</head>", head.encode() + b"</head>", 1)
+        return Response(body, media_type=ctype, headers={"Cache-Control": "no-cache"})
 
     async def static_file(request: Request) -> Response:
         name = request.path_params["name"]

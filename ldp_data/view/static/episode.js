@@ -30,6 +30,7 @@ function draw(cam) {
     cam.ctx.drawImage(img, 0, 0, cam.canvas.width, cam.canvas.height);
     cam.shown = t;
     cam.canvas.dataset.shown = String(t);
+    if (window.__firstFrameMs === undefined) window.__firstFrameMs = performance.now();  // since navigation start
   }
 }
 
@@ -171,7 +172,8 @@ function navigate(id) { if (id !== null && id !== undefined) location.href = "/e
 async function main() {
   document.getElementById("back").href = "/" + stateQuery(state);
   try {
-    ep = await getJSON(`/api/episodes/${epId}` + stateQuery(state));
+    const inline = document.getElementById("ep-data");
+    ep = inline ? JSON.parse(inline.textContent) : await getJSON(`/api/episodes/${epId}` + stateQuery(state));
   } catch (e) {
     showStatus(e.message, "error");
     return;
