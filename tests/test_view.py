@@ -250,6 +250,13 @@ def test_cli_errors_are_one_line(tmp_path):
     store = small_store(tmp_path / "s.zarr", image_size=0)
     r = run_cli("view", str(store), "--where", "optimal=true")
     assert r.returncode == 1 and "--where and --save go with --rerun" in r.stderr
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        r = run_cli("view", str(store), "--no-open", "--port", str(busy.getsockname()[1]))
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and "cannot listen on 127.0.0.1" in r.stderr, r.stderr
     r = run_cli("view", "--help")
     assert r.returncode == 0 and "Example" in r.stdout
 

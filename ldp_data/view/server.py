@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ipaddress
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -59,17 +60,30 @@ def _server(config: ViewConfig, host: str, port: int):  # noqa: ANN202
     return uvicorn.Server(ucfg)
 
 
-def _bound_port(server: object) -> int:
-    for s in getattr(server, "servers", []):
-        for sock in s.sockets:
-            return int(sock.getsockname()[1])
-    raise RuntimeError("the server bound no socket")
+def _bind(host: str, port: int) -> socket.socket:
+    """Listen on ``host:port`` ourselves: a clear one-line error when that is not possible."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except OSError as exc:
+        raise ConfigError(f"--host {host}: not an address here ({exc.strerror or exc})") from None
+    family, _, _, _, addr = infos[0]
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(addr)
+        sock.listen(128)
+    except OSError as exc:
+        sock.close()
+        raise ConfigError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+    sock.set_inheritable(True)
+    return sock
 
 
 def start_in_thread(config: ViewConfig, host: str = "127.0.0.1", port: int = 0) -> Running:
     """Start the server on a background thread; returns once it listens (``port=0``: any free port)."""
+    sock = _bind(host, port)
     server = _server(config, host, port)
-    thread = threading.Thread(target=server.run, name="ldp-view", daemon=True)
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="ldp-view", daemon=True)
     thread.start()
     deadline = time.monotonic() + 30
     while not server.started:
@@ -78,23 +92,24 @@ def start_in_thread(config: ViewConfig, host: str = "127.0.0.1", port: int = 0) 
         if time.monotonic() > deadline:
             raise RuntimeError("the viewer did not start within 30 s")
         time.sleep(0.02)
-    return Running(server, thread, host, _bound_port(server), config.token)
+    return Running(server, thread, host, int(sock.getsockname()[1]), config.token)
 
 
 def serve(config: ViewConfig, host: str, port: int, on_ready: Callable[[Running], None]) -> None:
     """Serve in the foreground until interrupted; ``on_ready`` gets the bound address."""
     import asyncio
 
+    sock = _bind(host, port)
     server = _server(config, host, port)
 
     async def main() -> None:
-        task = asyncio.create_task(server.serve())
+        task = asyncio.create_task(server.serve(sockets=[sock]))
         while not server.started:
             if task.done():
                 await task
-                raise ConfigError(f"the viewer could not listen on {host}:{port} (in use, or not an address here)")
+                return
             await asyncio.sleep(0.02)
-        on_ready(Running(server, None, host, _bound_port(server), config.token))
+        on_ready(Running(server, None, host, int(sock.getsockname()[1]), config.token))
         await task
 
     asyncio.run(main())
