@@ -187,3 +187,27 @@ def test_refused_lock_is_shown_and_store_unchanged(tmp_path, page):
             assert st.episode(4).optimal is False
     finally:
         srv.stop()
+
+
+def test_hostile_text_is_shown_as_text(tmp_path, page):
+    """Source keys, tasks and attributes come from files: they are shown, never run as HTML."""
+    from ldp_data.episode import Episode
+
+    store = tmp_path / "s.zarr"
+    evil = "</script><script>window.__pwned=1</script><img src=x onerror=window.__pwned=2>"
+    rng = np.random.default_rng(0)
+    with Store.create(store) as st, st.operation("test"):
+        st.append_episode(Episode(
+            streams={"obs/q": rng.normal(size=(6, 2)).astype(np.float32),
+                     "action": rng.uniform(-1, 1, (6, 2)).astype(np.float32)},
+            source_kind="x", source_uri=evil, source_key=evil, task=evil, optimal=True, attrs={"note": evil}))
+    srv = start(store)
+    try:
+        for path in ("/", "/episode/0"):
+            page.goto(srv.url.rstrip("/") + path)
+            loaded(page)
+            assert page.evaluate("window.__pwned === undefined")
+        assert evil in page.inner_text("#attrs") and evil in page.inner_text("#title")
+        assert not page.errors, page.errors
+    finally:
+        srv.stop()
