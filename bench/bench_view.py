@@ -82,7 +82,7 @@ def measure(store: Path, browser, n_pages: int) -> dict[str, float]:  # noqa: AN
         urllib.request.urlopen(base + "/api/episodes?limit=5000").read()
         api_all = time.perf_counter() - t0
         # first frame of episodes not seen before
-        first, in_page = [], []
+        first, in_page, html_ms = [], [], []
         ids = [int(i * (total - 1) / max(1, n_pages - 1)) for i in range(n_pages)]
         for ep in ids:
             t0 = time.perf_counter()
@@ -91,6 +91,7 @@ def measure(store: Path, browser, n_pages: int) -> dict[str, float]:  # noqa: AN
                                    " return c && c.dataset.shown === '0'; })()", polling="raf")
             first.append(time.perf_counter() - t0)
             in_page.append(page.evaluate("window.__firstFrameMs"))
+            html_ms.append(page.evaluate("performance.getEntriesByType('navigation')[0].responseEnd"))
         # scrubbing a fresh episode frame by frame, waiting for each frame to be drawn
         page.goto(f"{base}/episode/{(ids[0] + 1) % total}")
         page.wait_for_function("document.querySelector('canvas[data-camera]')?.dataset.shown === '0'")
@@ -121,6 +122,7 @@ def measure(store: Path, browser, n_pages: int) -> dict[str, float]:  # noqa: AN
                 "api_all_rows_s": api_all,
                 "first_frame_ms_median": 1000 * statistics.median(first), "first_frame_ms_max": 1000 * max(first),
                 "first_frame_ms_in_page_median": statistics.median(in_page), "first_frame_ms_in_page_max": max(in_page),
+                "page_html_received_ms_median": statistics.median(html_ms),
                 "scrub_fps_browser": fps, "frame_requests_per_s": server_fps,
                 "server_rss_mb_start": rss0 / 2**20, "server_rss_mb_after": rss1 / 2**20}
     finally:

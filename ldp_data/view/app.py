@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import io
 import json
 import os
@@ -67,6 +68,12 @@ def _load_static() -> dict[str, tuple[bytes, str]]:
         suffix = Path(entry.name).suffix
         if suffix in STATIC_TYPES:
             out[entry.name] = (entry.read_bytes(), STATIC_TYPES[suffix])
+    # scripts and styles are cached by the browser: their addresses change with their content
+    stamp = hashlib.sha256(b"".join(b for n, (b, _) in sorted(out.items()) if not n.endswith(".html"))).hexdigest()[:12]
+    for name, (body, ctype) in list(out.items()):
+        if name.endswith(".html"):
+            body = re.sub(rb'(/static/[\w.-]+\.(?:js|css))"', rb'\1?v=' + stamp.encode() + b'"', body)
+            out[name] = (body, ctype)
     return out
 
 
@@ -443,7 +450,8 @@ def create_app(config: ViewConfig) -> Starlette:
         name = request.path_params["name"]
         if name not in static or name.endswith(".html"):
             return PlainTextResponse("not found", status_code=404)
-        return page(name)
+        body, ctype = static[name]
+        return Response(body, media_type=ctype, headers={"Cache-Control": "private, max-age=86400"})
 
     @api
     async def info(request: Request) -> Response:

@@ -198,6 +198,7 @@ async function main() {
     ctx.imageSmoothingEnabled = false;
     cams.push({name: c.name, canvas, ctx, frames: new Map(), shown: -1});
   }
+  for (const cam of cams) draw(cam);  // the first frame before anything else is drawn
   const scrub = document.getElementById("scrub");
   scrub.max = String(Math.max(0, length - 1));
   scrub.addEventListener("input", () => setT(parseInt(scrub.value, 10)));
