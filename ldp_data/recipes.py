@@ -95,6 +95,8 @@ class ModelSizes(_Strict):
     idm_blocks: int | None = Field(None, ge=1, description="IDM residual blocks (paper: 3; Can: 5)")
     idm_hidden_dim: int | None = Field(None, ge=1, description="IDM width (paper: 256; tiny preset: 64)")
     planner_step_embed_dim: int | None = Field(None, ge=1, description="planner diffusion-step embedding (paper: 256)")
+    planner_residual: bool = Field(
+        False, description="the planner diffuses the change from the current state, not the states")
     planner_full_res_skip: bool = Field(
         False, description="feed the planner U-Net's full-resolution skip to its output (DP's drops it; "
                            "narrow planners need it to learn: docs/training.md)")

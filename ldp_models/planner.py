@@ -35,6 +35,9 @@ class PlannerConfig(BaseModel):
     n_groups: int = 8
     mask_padding: bool = False
     """Exclude padded future steps from the loss (the original averages over all of them)."""
+    residual: bool = False
+    """Diffuse the change from the current state (future - obs) instead of the states themselves;
+    a dimension that stays put (e.g. an object's orientation) is then zero, not a copy to learn."""
     full_res_skip: bool = False
     """Also feed the full-resolution skip to the output (DP's UNet drops it; narrow planners
     cannot pass every input value through the half-resolution path: docs/training.md)."""
@@ -205,9 +208,10 @@ class LatentPlanner(nn.Module):
                 f"planner batch: expected obs (B, {c.obs_dim}) and future (B, {c.horizon}, "
                 f"{c.obs_dim}), got obs {tuple(obs.shape)} and future {tuple(future.shape)}"
             )
-        noise = torch.randn_like(future)
+        target = future - obs.unsqueeze(1) if c.residual else future
+        noise = torch.randn_like(target)
         t = self.schedule.sample_timesteps(B, future.device)
-        eps = self.net(self.schedule.add_noise(future, noise, t), t, obs)
+        eps = self.net(self.schedule.add_noise(target, noise, t), t, obs)
         pad = batch.get("pad_mask")
         valid = (~pad.bool()) if (pad is not None and c.mask_padding) else None
         loss = masked_mse(eps, noise, valid)
@@ -225,7 +229,7 @@ class LatentPlanner(nn.Module):
     ) -> torch.Tensor:
         """Plans ``(B, H_p, D)`` for conditions ``obs (B, D)`` (normalised space)."""
         c = self.config
-        return self.schedule.sample(
+        x = self.schedule.sample(
             lambda x, t: self.net(x, t, obs),
             (obs.shape[0], c.horizon, c.obs_dim),
             sampler=sampler,
@@ -235,3 +239,4 @@ class LatentPlanner(nn.Module):
             device=obs.device,
             dtype=obs.dtype,
         )
+        return x + obs.unsqueeze(1) if c.residual else x

@@ -154,6 +154,37 @@ def check_eval_seeds(study: Study, env_name: str) -> None:
 
 # -- running --------------------------------------------------------------------------------------
 
+def _claim(path: Path) -> Path | None:
+    """Take a cell for this process (``O_EXCL`` lock file holding the pid); None when a live
+    process holds it. A lock left by a killed process is taken over."""
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(path.read_text().strip() or "0")
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and _alive(pid):
+                return None
+            path.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return path
+    return None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _write_json(path: Path, obj: Any) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(obj, indent=1))
@@ -206,6 +237,11 @@ def run_study(study: Study, *, cells: str | None = None, quick: bool = False, ou
         if (cdir / "cell.json").exists():
             say(f"cell {k + 1}/{len(chosen)} {cid}: done before, skipped")
             continue
+        cdir.mkdir(parents=True, exist_ok=True)
+        lock = _claim(cdir / "cell.lock")
+        if lock is None:
+            say(f"cell {k + 1}/{len(chosen)} {cid}: running in another process, skipped")
+            continue
         eta = (float(np.mean(durations)) * (len(chosen) - k)) if durations else None
         if on_cell:
             on_cell(k, len(chosen), cid, eta)
@@ -235,6 +271,7 @@ def run_study(study: Study, *, cells: str | None = None, quick: bool = False, ou
                                                      "steps_to_success")} | {"per_episode": e["per_episode"]}
                           for lab, e in evals.items()}}
         _write_json(cdir / "cell.json", cell)
+        lock.unlink(missing_ok=True)
         durations.append(time.perf_counter() - t0)
     summary = summarise(study, out_dir, split_counts, eval_seeds, quick)
     summary["wall_s_this_run"] = round(time.perf_counter() - t_study, 1)

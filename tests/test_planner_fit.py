@@ -57,3 +57,31 @@ def test_narrow_planner_with_full_res_skip_beats_repeating_the_state() -> None:
     without = _fit(False)  # the measured cause: the same budget without the skip cannot copy x_t
     assert without["eps_t90"] > 2 * with_skip["eps_t90"], (without, with_skip)
     assert without["forecast"] > with_skip["forecast"], (without, with_skip)
+
+
+def test_residual_planner_keeps_still_dimensions_still() -> None:
+    """An object's orientation that stays put within a window but is +0.7 or -0.7 across windows
+    (a quaternion's sign): the residual planner diffuses the change, so it keeps it exactly."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+
+    def batch(r: np.random.Generator, b: int) -> dict[str, torch.Tensor]:
+        d = _batch(r, b)
+        sign = torch.tensor(r.choice([-0.7, 0.7], size=(b, 1)), dtype=torch.float32)
+        d["obs"] = torch.cat([d["obs"], sign], 1)
+        d["future"] = torch.cat([d["future"], sign[:, None].expand(b, 8, 1)], 2)
+        return d
+
+    planner = LatentPlanner(PlannerConfig.preset("tiny", obs_dim=13, horizon=8, down_dims=[32, 64, 128],
+                                                 full_res_skip=True, residual=True))
+    opt = torch.optim.Adam(planner.parameters(), 1e-3)
+    for _ in range(150):
+        loss, _ = planner.compute_loss(batch(rng, 64))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    held = batch(np.random.default_rng(1), 128)
+    with torch.no_grad():
+        plan = planner.sample(held["obs"], sampler="ddpm", generator=torch.Generator().manual_seed(0))
+    still = float(((plan[..., -1] - held["future"][..., -1]) ** 2).mean())
+    assert still < 0.01, still  # a wrong sign would cost 1.96

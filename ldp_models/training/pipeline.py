@@ -105,6 +105,8 @@ def build_models(recipe: Recipe, obs_dim: int, action_dim: int) -> tuple[LatentP
         p_over["diffusion_step_embed_dim"] = recipe.model.planner_step_embed_dim
     if recipe.model.planner_full_res_skip:
         p_over["full_res_skip"] = True
+    if recipe.model.planner_residual:
+        p_over["residual"] = True
     preset = recipe.model.size
     return LatentPlanner(PlannerConfig.preset(preset, **p_over)), InverseDynamics(IDMConfig.preset(preset, **i_over))
 
