@@ -156,7 +156,8 @@ def test_lerobot_export_matches_v30_fields(tmp_path: Path) -> None:
     root = tmp_path / "lr"
     info = json.loads((root / "meta/info.json").read_text())
     assert info["codebase_version"] == "v3.0" and info["fps"] == 20
-    assert info["total_episodes"] == 4 and info["total_frames"] == sum(r.length for r in kept)
+    # every episode ends in a final observation (no action): it is left out of the frame table
+    assert info["total_episodes"] == 4 and info["total_frames"] == sum(r.length - 1 for r in kept)
     assert info["total_tasks"] == 2 and info["splits"] == {"train": "0:4"} and info["chunks_size"] == 1000
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
     assert info["video_path"] is None
@@ -170,8 +171,11 @@ def test_lerobot_export_matches_v30_fields(tmp_path: Path) -> None:
     for k in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
         assert f[k]["shape"] == [1]
     assert f["timestamp"]["dtype"] == "float32" and f["index"]["dtype"] == "int64"
-    for k in ("action_is_valid", "episode_is_optimal", "episode_has_actions", "episode_success"):
+    for k in ("is_action_valid", "episode_is_optimal", "episode_has_actions", "episode_success"):
         assert k in f
+    assert "action_is_valid" not in f  # LeRobot would take it for an action output (prefix match)
+    assert f["observation.state"] == {"dtype": "float32", "shape": [3],
+                                      "names": ["eef_pos.x", "eef_pos.y", "eef_pos.z"]}
 
     tasks = pd.read_parquet(root / "meta/tasks.parquet")
     assert sorted(tasks.index) == ["Can", "Lift"] and sorted(tasks["task_index"]) == [0, 1]
@@ -180,11 +184,11 @@ def test_lerobot_export_matches_v30_fields(tmp_path: Path) -> None:
     assert [e["episode_index"] for e in eps] == [0, 1, 2, 3]
     start = 0
     for e, rec in zip(eps, kept, strict=True):
-        assert e["length"] == rec.length and e["tasks"] == [rec.task]
-        assert (e["dataset_from_index"], e["dataset_to_index"]) == (start, start + rec.length)
+        assert e["length"] == rec.length - 1 and e["tasks"] == [rec.task]
+        assert (e["dataset_from_index"], e["dataset_to_index"]) == (start, start + rec.length - 1)
         assert (e["data/chunk_index"], e["data/file_index"]) == (0, 0)
         assert e["stats/action/count"] == [rec.length - 1]  # the final row has no action
-        start += rec.length
+        start += rec.length - 1
 
     pf = pq.ParquetFile(root / "data/chunk-000/file-000.parquet")
     assert pf.metadata.num_row_groups == 4  # one row group per episode
@@ -200,8 +204,8 @@ def test_lerobot_export_matches_v30_fields(tmp_path: Path) -> None:
     rec = kept[1]
     sl = slice(eps[1]["dataset_from_index"], eps[1]["dataset_to_index"])
     assert set(np.asarray(frames.column("episode_is_optimal"))[sl]) == {{True: 1, False: 0, None: -1}[rec.optimal]}
-    assert np.asarray(frames.column("action_is_valid"))[sl].tolist() == [True] * (rec.length - 1) + [False]
-    np.testing.assert_allclose(np.asarray(frames.column("timestamp"))[sl], np.arange(rec.length) / 20, rtol=1e-6)
+    assert np.asarray(frames.column("is_action_valid"))[sl].tolist() == [True] * (rec.length - 1)
+    np.testing.assert_allclose(np.asarray(frames.column("timestamp"))[sl], np.arange(rec.length - 1) / 20, rtol=1e-6)
 
     stats = json.loads((root / "meta/stats.json").read_text())
     acts = np.concatenate([st.read_episode(r.id)["action"][:-1] for r in kept])
@@ -251,11 +255,17 @@ def test_lerobot_foreign_v30_without_sidecars(tmp_path: Path) -> None:
     assert b.n_episodes == st.n_episodes
     for ra, rb in zip(st.episodes(), b.episodes(), strict=True):
         assert rb.source_kind == "lerobot" and rb.optimal is None and rb.task == ra.task
+        # a plain LeRobot reader sees the frames that have an action: the final observation
+        # lives in ldp-data's own meta/ldp_final_obs.parquet
+        m = ra.length - 1
+        assert rb.length == m
         xa, xb = st.read_episode(ra.id), b.read_episode(rb.id)
-        np.testing.assert_array_equal(xa["obs/agentview_image"], xb["obs/agentview_image"])
-        np.testing.assert_array_equal(xa["action"], xb["action"])
-        np.testing.assert_array_equal(xa["reward"], xb["reward"])
-        np.testing.assert_array_equal(xa["state"].reshape(ra.length, -1), xb["state"])
+        np.testing.assert_array_equal(xa["obs/agentview_image"][:m], xb["obs/agentview_image"])
+        np.testing.assert_array_equal(xa["action"][:m], xb["action"])
+        assert np.isfinite(xb["action"]).all()
+        np.testing.assert_array_equal(xa["reward"][:m], xb["reward"])
+        np.testing.assert_array_equal(xa["state"].reshape(ra.length, -1)[:m], xb["state"])
+        np.testing.assert_array_equal(xa["obs/eef_pos"][:m], xb["obs/state"])  # observation.state
     assert b.stream_specs["obs/eef_pos"].names == ["x", "y", "z"]
 
 

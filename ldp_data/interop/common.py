@@ -204,6 +204,46 @@ def read_export_steps(store: Store, rec: EpisodeRecord, streams: list[str]) -> d
     return data
 
 
+@dataclass
+class TrainRows:
+    """One episode's rows as a trainer format gets them (see :func:`train_rows`)."""
+
+    kept: int  # rows that go into the trainer's frame table
+    action: np.ndarray  # (kept, A) float32, finite everywhere
+    valid: np.ndarray  # (kept,) bool: the action row is real (False: held from a neighbour)
+
+    @property
+    def held(self) -> int:
+        return int((~self.valid).sum())
+
+
+def train_rows(rec: EpisodeRecord, data: dict[str, np.ndarray], *, where: str = "") -> TrainRows:
+    """The rows of one episode that a trainer may sample, with an action that is never NaN.
+
+    * A final observation (``terminal_obs`` and no action on the last row) is **left out**: a
+      trainer samples every row it has as a (observation, action) pair, and that row has no
+      action. Windows that reach past the end are the trainer's own padding (LeRobot clamps and
+      sets ``action_is_pad``; Diffusion Policy's sampler repeats the edge row; robomimic pads
+      with the edge row).
+    * Any other row without an action (a teleop dropout) is kept and **holds** the nearest
+      earlier valid action (the first valid one before any), with ``valid`` False.
+    """
+    n = rec.length
+    a = data["action"]
+    valid = data.get("action_valid")
+    if valid is None:
+        valid = np.isfinite(a.reshape(n, -1)).all(axis=1)
+    kept = n - 1 if (rec.terminal_obs and n > 0 and not bool(valid[-1])) else n
+    v = np.asarray(valid[:kept], dtype=bool)
+    if not v.any():
+        raise StoreFormatError(f"{where or 'store'}: episode {rec.id}: no step with an action to export")
+    idx = np.where(v, np.arange(kept), -1)
+    np.maximum.accumulate(idx, out=idx)  # last valid row at or before each row
+    idx[idx < 0] = int(np.flatnonzero(v)[0])
+    act = np.ascontiguousarray(a[:kept][idx], dtype=np.float32)
+    return TrainRows(kept=kept, action=act, valid=v.copy())
+
+
 def dumps(obj: Any) -> str:
     return json.dumps(obj, default=str, sort_keys=True)
 

@@ -11,17 +11,31 @@ Export layout (``formats.md`` §5.1)::
     data/chunk-000/file-000.parquet             frames, one row group per episode
     videos/<key>/chunk-000/file-000.mp4         only with ``video=True`` (needs PyAV)
 
+Made to train as is with LeRobot's policies:
+
+* ``observation.state`` (float32) is the proprio streams concatenated in a recorded order (every
+  low-dim ``obs/*`` stream by default, or ``state_keys``), its ``names`` the elements' names; the
+  streams also stay as their own ``observation.<key>`` features.
+* ``action`` never holds NaN: an episode's final observation (no action after it) is **left out
+  of the frame table** — LeRobot's own padding covers windows past the end (it clamps to the
+  episode and sets ``action_is_pad``) — and kept in ``meta/ldp_final_obs.parquet`` (same columns,
+  one row per episode that has one) so ``ingest lerobot`` restores it. Other rows without an
+  action (teleop dropouts) hold the previous valid action, with ``is_action_valid`` false.
+* Flag columns are named so that LeRobot, which picks features by prefix (``observation*`` are
+  inputs, ``action*`` outputs), takes none of them for a model feature.
+
 Flags LeRobot has no field for travel twice: as episode metadata (``meta/ldp_episodes.parquet``:
 ``is_optimal``, ``has_actions``, ``success``, ``quality``, ``tags``, ``splits``, source) and as
-per-frame columns (``action_is_valid``, ``episode_is_optimal``, ``episode_has_actions``,
+per-frame columns (``is_action_valid``, ``episode_is_optimal``, ``episode_has_actions``,
 ``episode_success``; tristates as int8 1 / 0 / −1 = unknown) that any LeRobot loader returns.
+Exports written before the final row moved out (``action_is_valid``, NaN final actions) still import.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +56,7 @@ from ldp_data.interop.common import (
     output_dir,
     read_export_steps,
     select_for_export,
+    train_rows,
     tri,
 )
 from ldp_data.interop.models import LeRobotSidecar
@@ -57,7 +72,11 @@ DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 AUTO_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
-FLAG_FEATURES = ("action_is_valid", "episode_is_optimal", "episode_has_actions", "episode_success")
+VALID_FEATURE = "is_action_valid"
+LEGACY_VALID_FEATURE = "action_is_valid"  # older exports; LeRobot took it for an action output
+FLAG_FEATURES = (VALID_FEATURE, "episode_is_optimal", "episode_has_actions", "episode_success", LEGACY_VALID_FEATURE)
+STATE_FEATURE = "observation.state"
+FINAL_OBS_PATH = "meta/ldp_final_obs.parquet"
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 STAT_NAMES = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
 NEXT_STREAMS = {"reward": "next.reward", "done": "next.done", "success": "next.success"}
@@ -215,14 +234,18 @@ def export_lerobot(
     video: bool = False,
     video_codec: str = "libsvtav1",
     robot_type: str | None = None,
+    state_keys: Sequence[str] | None = None,
     on_total: Callable[[int], None] | None = None,
     on_episode: Callable[[int], None] | None = None,
 ) -> ExportResult:
     """Write the selected episodes as a LeRobot v3.0 dataset folder at ``out``.
 
     LeRobot has no per-episode action availability (every frame carries every feature), so
-    action-free episodes are refused unless ``drop_action_free``; partial rows (teleop dropouts,
-    a final observation) are NaN with ``action_is_valid`` false.
+    action-free episodes are refused unless ``drop_action_free``. A final observation is moved to
+    ``meta/ldp_final_obs.parquet``; other rows without an action hold the previous one with
+    ``is_action_valid`` false (:func:`~ldp_data.interop.common.train_rows`). ``state_keys``: the
+    store streams concatenated into ``observation.state``, in that order (``obs/`` may be left
+    off; default every low-dim ``obs/*`` stream in name order; empty: no state feature).
     """
     t0 = time.perf_counter()
     if video:
@@ -258,7 +281,11 @@ def export_lerobot(
             size = int(np.prod(spec.shape)) if spec.shape else 1
             names = spec.names if spec.names and len(spec.shape) == 1 and len(spec.names) == size else None
             features[key] = {"dtype": np.dtype(spec.dtype).name, "shape": [size], "names": names}
-    features["action_is_valid"] = {"dtype": "bool", "shape": [1], "names": None}
+    state = _state_layout(store, specs, state_keys, fmap)
+    if state:
+        features[STATE_FEATURE] = {"dtype": "float32", "shape": [sum(len(nm) for _, nm in state)],
+                                   "names": [x for _, nm in state for x in nm]}
+    features[VALID_FEATURE] = {"dtype": "bool", "shape": [1], "names": None}
     features["episode_is_optimal"] = {"dtype": "int8", "shape": [1], "names": None}
     features["episode_has_actions"] = {"dtype": "bool", "shape": [1], "names": None}
     features["episode_success"] = {"dtype": "int8", "shape": [1], "names": None}
@@ -279,6 +306,8 @@ def export_lerobot(
     ep_stats: dict[str, list[dict[str, np.ndarray]]] = {k: [] for k in features if features[k]["dtype"] != "string"}
     with output_dir(out, overwrite=overwrite, store_path=store.path) as tmp:
         encoders = {k: _VideoWriter(tmp, k, fps_i, video_codec) for k, ft in features.items() if ft["dtype"] == "video"}
+        finals: list[pa.Table] = []
+        held = 0
         writer: pq.ParquetWriter | None = None
         chunk_i = file_i = 0
         path = None
@@ -296,7 +325,11 @@ def export_lerobot(
                 writer = pq.ParquetWriter(str(path), schema, compression="snappy")
             data = read_export_steps(store, rec, sel.streams)
             n = rec.length
-            valid = data.get("action_valid", np.zeros(n, bool))
+            tr = train_rows(rec, data, where=str(store.path))
+            m = tr.kept  # rows in the frame table; row m (if m < n) is the final observation
+            held += tr.held
+            data["action"] = np.concatenate([tr.action, data["action"][m:]]).astype(data["action"].dtype, copy=False)
+            valid = np.concatenate([tr.valid, np.zeros(n - m, bool)])
             cols: dict[str, pa.Array] = {}
             frame_values: dict[str, np.ndarray] = {}
             video_cols: dict[str, Any] = {}
@@ -304,7 +337,7 @@ def export_lerobot(
                 spec = specs[name]
                 arr = data[name]
                 if key in encoders:
-                    video_cols.update(encoders[key].add(arr))
+                    video_cols.update(encoders[key].add(arr[:m]))
                     frame_values[key] = arr
                 elif spec.kind == "image":
                     cols[key] = _arrow.image_array(arr)
@@ -313,29 +346,41 @@ def export_lerobot(
                     flat = arr.astype(spec.dtype, copy=False).reshape(n, -1)
                     cols[key] = pa.array(flat[:, 0]) if features[key]["shape"] == [1] else _arrow.vector_array(flat)
                     frame_values[key] = flat
+            if "action" in frame_values:  # stats count real actions only
+                frame_values["action"] = np.where(valid[:, None], frame_values["action"], np.nan)
+            if state:
+                sv = np.concatenate([data[name].reshape(n, -1).astype(np.float32) for name, _ in state], axis=1)
+                cols[STATE_FEATURE] = _arrow.vector_array(sv)
+                frame_values[STATE_FEATURE] = sv
             flags = {
-                "action_is_valid": valid.astype(bool),
+                VALID_FEATURE: valid.astype(bool),
                 "episode_is_optimal": np.full(n, TRISTATE_CODE[rec.optimal], np.int8),
                 "episode_has_actions": np.full(n, rec.has_actions, bool),
                 "episode_success": np.full(n, TRISTATE_CODE[rec.success], np.int8),
                 "timestamp": (np.arange(n) / fps_i).astype(np.float32),
                 "frame_index": np.arange(n, dtype=np.int64),
                 "episode_index": np.full(n, e, np.int64),
-                "index": np.arange(row, row + n, dtype=np.int64),
+                "index": np.concatenate([np.arange(row, row + m), np.full(n - m, -1)]).astype(np.int64),
                 "task_index": np.full(n, tasks[rec.task or NO_TASK], np.int64),
             }
             for k, v in flags.items():
                 cols[k] = pa.array(v)
                 frame_values[k] = v.reshape(n, 1)
             table = pa.Table.from_arrays([cols[f.name] for f in schema], schema=schema)
-            writer.write_table(table, row_group_size=max(n, 1))
+            writer.write_table(table.slice(0, m), row_group_size=max(m, 1))
+            if m < n:
+                fin = table.slice(m, n - m)
+                for key in encoders:  # a video holds the frame table's rows only: the final frame as PNG
+                    fin = fin.append_column(key, _arrow.image_array(data[fmap[key]][m:]))
+                finals.append(fin)
             er: dict[str, Any] = {
-                "episode_index": e, "tasks": [rec.task or NO_TASK], "length": n,
+                "episode_index": e, "tasks": [rec.task or NO_TASK], "length": m,
                 "data/chunk_index": chunk_i, "data/file_index": file_i,
-                "dataset_from_index": row, "dataset_to_index": row + n,
+                "dataset_from_index": row, "dataset_to_index": row + m,
             }
             er.update(video_cols)
             for k, v in frame_values.items():
+                v = v[:m]
                 if features[k]["dtype"] == "bool":
                     v = v.astype(np.float64)
                 s = _stats(v, features[k]["dtype"] in ("image", "video"))
@@ -345,21 +390,24 @@ def export_lerobot(
             er["meta/episodes/chunk_index"] = 0
             er["meta/episodes/file_index"] = 0
             ep_rows.append(er)
-            m = episode_meta(store, rec)
+            em = episode_meta(store, rec)
             ldp_rows.append({
-                "episode_index": e, "store_id": m["id"], "is_optimal": TRISTATE_CODE[rec.optimal],
+                "episode_index": e, "store_id": em["id"], "is_optimal": TRISTATE_CODE[rec.optimal],
                 "has_actions": rec.has_actions, "success": TRISTATE_CODE[rec.success],
                 "quality": rec.quality or "", "tags": sorted(rec.tags), "splits": dumps(rec.splits),
                 "task": rec.task, "source_kind": rec.source_kind, "source_uri": rec.source_uri,
                 "source_key": rec.source_key, "content_hash": rec.content_hash,
                 "terminal_obs": rec.terminal_obs, "actions_stripped": rec.actions_stripped,
-                "streams": list(rec.streams), "attrs": dumps(m["attrs"]), "report": dumps(m["report"]),
+                "streams": list(rec.streams), "attrs": dumps(em["attrs"]), "report": dumps(em["report"]),
             })
-            row += n
+            row += m
             if on_episode:
                 on_episode(n)
         if writer is not None:
             writer.close()
+        if finals:
+            (tmp / FINAL_OBS_PATH).parent.mkdir(parents=True, exist_ok=True)
+            pq.write_table(pa.concat_tables(finals), str(tmp / FINAL_OBS_PATH), compression="snappy")
         for enc in encoders.values():
             enc.close()
         meta = tmp / "meta"
@@ -389,10 +437,51 @@ def export_lerobot(
         }
         (meta / "info.json").write_text(json.dumps(info, indent=4))
         (meta / "ldp_data.json").write_text(
-            LeRobotSidecar(version=FORMAT_VERSION, feature_to_stream=fmap, streams=specs).model_dump_json(indent=1))
+            LeRobotSidecar(version=FORMAT_VERSION, feature_to_stream=fmap, streams=specs,
+                           state_streams=[name for name, _ in state], valid_feature=VALID_FEATURE,
+                           final_obs=FINAL_OBS_PATH if finals else None).model_dump_json(indent=1))
     return ExportResult(format="lerobot", out=str(out), episodes=len(sel.records), frames=row, streams=sel.streams,
                         dropped_action_free=len(sel.dropped_action_free), seconds=time.perf_counter() - t0,
-                        extra={"fps": fps_i, "tasks": len(tasks), "video": sorted(encoders)})
+                        extra={"fps": fps_i, "tasks": len(tasks), "video": sorted(encoders),
+                               "state": [name for name, _ in state], "final_obs_moved": len(finals),
+                               "held_actions": held})
+
+
+def _state_layout(store: Store, specs: dict[str, StreamSpec], state_keys: Sequence[str] | None,
+                  fmap: dict[str, str]) -> list[tuple[str, list[str]]]:
+    """The streams of ``observation.state`` in order, each with its element names."""
+    if STATE_FEATURE in fmap:  # the store already has a stream that is LeRobot's state
+        if state_keys:
+            raise ConfigError(f"{store.path}: stream '{fmap[STATE_FEATURE]}' already maps to {STATE_FEATURE}; "
+                              f"drop --state-keys or rename that stream")
+        return []
+    if state_keys is None:
+        names = [n for n, sp in specs.items() if n.startswith("obs/") and sp.kind in ("lowdim", "scalar")
+                 and np.dtype(sp.dtype).kind in "fiub"]
+    else:
+        names = []
+        for k in state_keys:
+            k = k.strip()
+            name = k if k in specs else f"obs/{k}"
+            if name not in specs:
+                have = ", ".join(n for n, sp in specs.items() if sp.kind != "image") or "none"
+                raise ConfigError(f"{store.path}: --state-keys: no stream '{k}' in the selection (low-dim streams: {have})")
+            if specs[name].kind == "image" or np.dtype(specs[name].dtype).kind not in "fiub":
+                raise ConfigError(f"{store.path}: --state-keys: '{name}' is not a numeric low-dim stream")
+            if name in names:
+                raise ConfigError(f"{store.path}: --state-keys: '{name}' is listed twice")
+            names.append(name)
+    out = []
+    for name in names:
+        sp = specs[name]
+        size = int(np.prod(sp.shape)) if sp.shape else 1
+        short = name[4:] if name.startswith("obs/") else name
+        if sp.names and len(sp.names) == size:
+            el = [f"{short}.{x}" for x in sp.names]
+        else:
+            el = [f"{short}.{i}" for i in range(size)]
+        out.append((name, el))
+    return out
 
 
 def _codec_label(codec: str) -> str:
@@ -474,6 +563,8 @@ class LeRobotSource(EpisodeSource):
         self.specs: dict[str, StreamSpec] = {}
         self._loaded = False
         self._file_cache: tuple[Path, pa.Table] | None = None
+        self.valid_feature = VALID_FEATURE
+        self.finals: dict[int, pa.Table] = {}  # episode_index -> its final observation (ldp-data exports)
 
     def _load(self) -> None:
         if self._loaded:
@@ -507,6 +598,19 @@ class LeRobotSource(EpisodeSource):
                 raise SourceError(str(side), f"version {doc.version} is not the supported {FORMAT_VERSION}")
             self.fmap = dict(doc.feature_to_stream)
             self.specs = dict(doc.streams)
+            self.valid_feature = doc.valid_feature
+            if doc.final_obs:
+                fp = self.root / doc.final_obs
+                if not fp.exists():
+                    raise SourceError(str(side), f"names {doc.final_obs}, which is missing")
+                ft = pq.read_table(fp)
+                if "episode_index" not in ft.column_names:
+                    raise SourceFieldError(str(fp), "final_obs", "episode_index", "column missing")
+                idx = _arrow.to_numpy(ft.column("episode_index"), "int64")
+                for i, e in enumerate(idx.tolist()):
+                    if e in self.finals:
+                        raise SourceFieldError(str(fp), f"episode_{e:06d}", "episode_index", "two final observations")
+                    self.finals[e] = ft.slice(i, 1)
         else:
             for key, ft in feats.items():
                 if key in AUTO_FEATURES or key in FLAG_FEATURES or ft.get("dtype") in ("string", "language"):
@@ -625,31 +729,19 @@ class LeRobotSource(EpisodeSource):
             n = part.num_rows
             side = self.ldp.get(e)
             wanted = set(side["streams"]) if side is not None else None
-            streams: dict[str, np.ndarray] = {}
-            for feat, name in self.fmap.items():
-                if wanted is not None and name not in wanted:
-                    continue
-                ft = feats[feat]
-                spec = self.specs.get(name)
-                try:
-                    if ft["dtype"] == "video":
-                        arr = self._decode_video(feat, ep, n)
-                    elif ft["dtype"] == "image":
-                        arr = _arrow.decode_images(_arrow.image_bytes(part.column(feat), self.root),
-                                                   spec.shape if spec else ft.get("shape"))
-                    else:
-                        arr = _arrow.to_numpy(part.column(feat), ft["dtype"])
-                        if spec is not None:
-                            arr = arr.reshape(n, *spec.shape).astype(spec.dtype, copy=False)
-                        elif arr.ndim == 1 and name not in NEXT_STREAMS:
-                            arr = arr.reshape(n, 1)
-                except (ValueError, OSError) as exc:
-                    raise SourceFieldError(self.uri, key, feat, str(exc)) from None
-                streams[name] = arr
+            final = self.finals.get(e) if side is not None else None
+            streams = self._streams(part, ep, key, wanted, video=True)
+            if final is not None:  # the final observation an ldp-data export left out of the frames
+                last = self._streams(final, ep, key, wanted, video=False)
+                streams = {k: np.concatenate([v, last[k]]) for k, v in streams.items()}
+                part = pa.concat_tables([part.select([c for c in part.column_names if c in final.column_names]),
+                                         final.select([c for c in part.column_names if c in final.column_names])])
+                n = part.num_rows
             if "action" in streams:
                 a = streams["action"].astype(np.float32, copy=True)
-                if "action_is_valid" in part.column_names:
-                    ok = _arrow.to_numpy(part.column("action_is_valid"), "bool").reshape(n)
+                vcol = next((c for c in (self.valid_feature, LEGACY_VALID_FEATURE) if c in part.column_names), None)
+                if vcol is not None:
+                    ok = _arrow.to_numpy(part.column(vcol), "bool").reshape(n)
                     a[~ok] = np.nan
                 streams["action"] = a
             info = {name: StreamInfo(names=s.names, units=s.units, rate_hz=s.rate_hz, source=s.source, resize=s.resize)
@@ -686,6 +778,37 @@ class LeRobotSource(EpisodeSource):
             if splits:
                 self.splits_of[id(epi)] = splits
             yield epi
+
+    def _streams(self, part: pa.Table, ep: dict[str, Any], key: str, wanted: set[str] | None, *,
+                 video: bool) -> dict[str, np.ndarray]:
+        """The mapped features of ``part`` as store streams (``video=False``: video features are
+        PNG columns of the table, as in the final-observation file)."""
+        feats = self.info["features"]
+        n = part.num_rows
+        streams: dict[str, np.ndarray] = {}
+        for feat, name in self.fmap.items():
+            if wanted is not None and name not in wanted:
+                continue
+            ft = feats[feat]
+            spec = self.specs.get(name)
+            try:
+                if ft["dtype"] == "video" and video:
+                    arr = self._decode_video(feat, ep, n)
+                elif ft["dtype"] in ("image", "video"):
+                    if feat not in part.column_names:
+                        raise ValueError("column missing")
+                    arr = _arrow.decode_images(_arrow.image_bytes(part.column(feat), self.root),
+                                               spec.shape if spec else ft.get("shape"))
+                else:
+                    arr = _arrow.to_numpy(part.column(feat), ft["dtype"])
+                    if spec is not None:
+                        arr = arr.reshape(n, *spec.shape).astype(spec.dtype, copy=False)
+                    elif arr.ndim == 1 and name not in NEXT_STREAMS:
+                        arr = arr.reshape(n, 1)
+            except (ValueError, OSError, KeyError) as exc:
+                raise SourceFieldError(self.uri, key, feat, str(exc)) from None
+            streams[name] = arr
+        return streams
 
     def _task(self, ep: dict[str, Any], part: pa.Table) -> str:
         if "task_index" in part.column_names and self.tasks:

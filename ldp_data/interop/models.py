@@ -61,6 +61,12 @@ class LeRobotSidecar(BaseModel):
     version: int
     feature_to_stream: dict[str, str] = Field(description="LeRobot feature key -> store stream name")
     streams: dict[str, StreamSpec]
+    state_streams: list[str] = Field(
+        default_factory=list, description="store streams concatenated (flattened, float32) into observation.state, in order")
+    valid_feature: str = Field(
+        default="action_is_valid", description="per-frame bool column: the action row is real (not held)")
+    final_obs: str | None = Field(
+        default=None, description="file holding each episode's final observation (left out of the frame table)")
 
 
 class DPZarrAttrs(BaseModel):
