@@ -466,7 +466,8 @@ def test_dp_zarr_layout_and_values(tmp_path: Path) -> None:
     assert root.metadata.zarr_format == 2  # DP's ReplayBuffer is written for zarr 2
     assert (tmp_path / "dp.zarr/.zgroup").exists() and (tmp_path / "dp.zarr/meta/episode_ends/.zarray").exists()
     ends = root["meta/episode_ends"][:]
-    assert ends.dtype == np.int64 and ends.tolist() == np.cumsum([r.length for r in kept]).tolist()
+    # the final observation of each episode (no action after it) is left out
+    assert ends.dtype == np.int64 and ends.tolist() == np.cumsum([r.length - 1 for r in kept]).tolist()
     data = root["data"]
     assert sorted(data.array_keys()) == ["action", "action_valid", "agentview_image", "done", "eef_pos",
                                           "reward", "state", "wrist_image"]
@@ -481,13 +482,16 @@ def test_dp_zarr_layout_and_values(tmp_path: Path) -> None:
     for e, rec in enumerate(kept):
         x = st.read_episode(rec.id)
         stop = int(ends[e])
-        np.testing.assert_array_equal(img[start:stop], x["obs/agentview_image"])
-        np.testing.assert_array_equal(data["action"][start:stop], x["action"])
-        np.testing.assert_array_equal(data["action_valid"][start:stop], x["action_valid"])
+        m = rec.length - 1
+        np.testing.assert_array_equal(img[start:stop], x["obs/agentview_image"][:m])
+        np.testing.assert_array_equal(data["action"][start:stop], x["action"][:m])
+        np.testing.assert_array_equal(data["action_valid"][start:stop], x["action_valid"][:m])
         start = stop
+    assert np.isfinite(data["action"][:]).all()
     meta = root["meta"]
     assert meta["is_optimal"][:].tolist() == [1] * len(kept)
     assert meta["has_actions"][:].tolist() == [True] * len(kept)
+    assert meta["final_obs_dropped"][:].tolist() == [True] * len(kept)
     assert meta["success"][:].tolist() == [{True: 1, False: 0, None: -1}[r.success] for r in kept]
     assert list(meta["source_key"][:]) == [r.source_key for r in kept]
     assert [json.loads(t) for t in meta["tags"][:]] == [sorted(r.tags) for r in kept]
@@ -606,3 +610,220 @@ def test_cli_round_trip_and_help(tmp_path: Path) -> None:
         out = run_cli(*args, check=True).stdout
         assert "Example" in out
     shutil.rmtree(tmp_path / "hf")
+
+
+# -- trainer-ready exports: independent readers -----------------------------------------------------
+# Each reader below follows the target format's documentation (LeRobot v3.0's meta/info.json +
+# parquet layout and its delta-timestamp padding, Diffusion Policy's replay buffer and
+# SequenceSampler, robomimic's HDF5 layout), not the exporter's code.
+def _dropout_store(path: Path) -> Path:
+    """Episodes whose actions drop out inside the episode (teleop), one without a final
+    observation, and no reward / done streams (as teleop and ALOHA stores have)."""
+    rng = np.random.default_rng(11)
+    with Store.open_or_create(path, command="t") as st, st.operation("t"):
+        for e, (n, gaps, terminal) in enumerate([(12, [0, 5, 6], True), (9, [4], False), (10, [], True)]):
+            a = rng.normal(size=(n, 3)).astype(np.float32)
+            a[gaps] = np.nan
+            if terminal:
+                a[-1] = np.nan
+            st.append_episode(Episode(
+                streams={"obs/front_image": rng.integers(0, 256, (n, 8, 8, 3), dtype=np.uint8),
+                         "obs/joint_pos": rng.normal(size=(n, 2)).astype(np.float32),
+                         "obs/gripper": rng.normal(size=(n, 1)).astype(np.float32), "action": a},
+                source_kind="mcap", source_uri="rec.mcap", source_key=f"ep{e}", task="pick",
+                optimal=[True, None, False][e], success=[True, False, None][e], tags=["teleop", f"op{e % 2}"],
+                terminal_obs=terminal))
+    return path
+
+
+def _png(blob: bytes) -> np.ndarray:
+    import io
+
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(blob)))
+
+
+def _read_lerobot(root: Path) -> tuple[dict, list[dict], dict[str, np.ndarray]]:
+    """info.json, the episode table and every frame column (images decoded), as LeRobot's
+    v3.0 layout documents them."""
+    info = json.loads((root / "meta/info.json").read_text())
+    eps: list[dict] = []
+    for f in sorted((root / "meta/episodes").glob("chunk-*/file-*.parquet")):
+        eps.extend(pq.read_table(f).to_pylist())
+    eps.sort(key=lambda e: e["episode_index"])
+    files = sorted({info["data_path"].format(chunk_index=e["data/chunk_index"], file_index=e["data/file_index"])
+                    for e in eps})
+    import pyarrow as pa
+
+    table = pa.concat_tables([pq.read_table(root / f) for f in files])
+    cols: dict[str, np.ndarray] = {}
+    for key, ft in info["features"].items():
+        col = table.column(key).to_pylist()
+        if ft["dtype"] == "image":
+            cols[key] = np.stack([_png(x["bytes"]) for x in col])
+        else:
+            cols[key] = np.asarray(col, dtype=ft["dtype"])
+    return info, eps, cols
+
+
+def _lerobot_window(index: int, ep: dict, deltas: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """LeRobot's delta-timestamp query: frame indices clamped to the episode, and is_pad."""
+    want = index + np.asarray(deltas)
+    lo, hi = ep["dataset_from_index"], ep["dataset_to_index"]
+    return np.clip(want, lo, hi - 1), (want < lo) | (want >= hi)
+
+
+def test_lerobot_export_read_back_by_an_independent_reader(tmp_path: Path) -> None:
+    src = build_store(tmp_path / "src.zarr", action_free=(), depth=True)
+    st = Store.open(src)
+    res = export_lerobot(st, tmp_path / "lr")
+    info, eps, cols = _read_lerobot(tmp_path / "lr")
+    f = info["features"]
+    # LeRobot picks features by prefix: only `action` is an output; inputs are observation.*
+    assert [k for k in f if k.startswith("action")] == ["action"]
+    assert sorted(k for k in f if k.startswith("observation")) == [
+        "observation.eef_pos", "observation.images.agentview", "observation.images.depth",
+        "observation.images.wrist", "observation.state"]
+    assert res.extra["state"] == ["obs/eef_pos"] and res.extra["final_obs_moved"] == 5
+    recs = st.episodes()
+    assert info["total_frames"] == len(cols["index"]) == sum(r.length - 1 for r in recs)
+    assert np.isfinite(cols["action"]).all()
+    for e, (ep, rec) in enumerate(zip(eps, recs, strict=True)):
+        x = st.read_episode(rec.id)
+        m = rec.length - 1
+        sl = slice(ep["dataset_from_index"], ep["dataset_to_index"])
+        assert ep["length"] == m and (cols["episode_index"][sl] == e).all()
+        assert cols["frame_index"][sl].tolist() == list(range(m))
+        np.testing.assert_array_equal(cols["observation.images.agentview"][sl], x["obs/agentview_image"][:m])
+        np.testing.assert_array_equal(cols["observation.images.wrist"][sl], x["obs/wrist_image"][:m])
+        np.testing.assert_array_equal(cols["observation.images.depth"][sl], x["obs/depth_image"][:m, ..., 0])
+        np.testing.assert_array_equal(cols["observation.state"][sl], x["obs/eef_pos"][:m])
+        np.testing.assert_array_equal(cols["observation.eef_pos"][sl], x["obs/eef_pos"][:m])
+        np.testing.assert_array_equal(cols["action"][sl], x["action"][:m])
+        np.testing.assert_array_equal(cols["next.reward"][sl], x["reward"][:m])
+        np.testing.assert_array_equal(cols["state"][sl], x["state"][:m].reshape(m, -1))
+        assert cols["is_action_valid"][sl].all()
+        assert (cols["episode_is_optimal"][sl] == {True: 1, False: 0, None: -1}[rec.optimal]).all()
+        # every 16-step action window LeRobot can draw is finite; past the end it is padding
+        for i in range(sl.start, sl.stop):
+            idx, pad = _lerobot_window(i, ep, list(range(16)))
+            assert np.isfinite(cols["action"][idx]).all()
+            assert pad.sum() == max(0, i + 16 - sl.stop)
+    # the final observations are in ldp-data's own file, one row per episode
+    fin = pq.read_table(tmp_path / "lr/meta/ldp_final_obs.parquet").to_pylist()
+    assert [r["episode_index"] for r in fin] == list(range(5))
+    for r, rec in zip(fin, recs, strict=True):
+        last = st.read_steps(rec.id, rec.length - 1, rec.length)
+        np.testing.assert_array_equal(_png(r["observation.images.agentview"]["bytes"]), last["obs/agentview_image"][0])
+        assert r["frame_index"] == rec.length - 1 and r["is_action_valid"] is False and r["index"] == -1
+    stats = json.loads((tmp_path / "lr/meta/stats.json").read_text())
+    allstate = np.concatenate([st.read_episode(r.id)["obs/eef_pos"][:-1] for r in recs])
+    np.testing.assert_allclose(stats["observation.state"]["mean"], allstate.mean(0), rtol=1e-5)
+
+
+def test_lerobot_dropouts_hold_actions_and_come_back(tmp_path: Path) -> None:
+    src = _dropout_store(tmp_path / "src.zarr")
+    st = Store.open(src)
+    res = export_lerobot(st, tmp_path / "lr", state_keys=["gripper", "obs/joint_pos"])
+    assert res.extra["held_actions"] == 4 and res.extra["final_obs_moved"] == 2
+    info, eps, cols = _read_lerobot(tmp_path / "lr")
+    assert info["features"]["observation.state"]["names"] == ["gripper.0", "joint_pos.0", "joint_pos.1"]
+    assert np.isfinite(cols["action"]).all()
+    for ep, rec in zip(eps, st.episodes(), strict=True):
+        x = st.read_episode(rec.id)
+        m = rec.length - 1 if rec.terminal_obs else rec.length
+        sl = slice(ep["dataset_from_index"], ep["dataset_to_index"])
+        assert sl.stop - sl.start == m
+        ok = x["action_valid"][:m]
+        np.testing.assert_array_equal(cols["is_action_valid"][sl], ok)
+        np.testing.assert_array_equal(cols["action"][sl][ok], x["action"][:m][ok])
+        # a held row repeats the last real action before it (the first real one at the start)
+        for t in np.flatnonzero(~ok):
+            before = np.flatnonzero(ok[:t])
+            src_t = before[-1] if len(before) else np.flatnonzero(ok)[0]
+            np.testing.assert_array_equal(cols["action"][sl][t], x["action"][src_t])
+        np.testing.assert_array_equal(cols["observation.state"][sl],
+                                      np.concatenate([x["obs/gripper"], x["obs/joint_pos"]], axis=1)[:m])
+    # ingest gives back the NaN rows, the final observations and the content hashes
+    ingest("lerobot", tmp_path / "lr", tmp_path / "back.zarr")
+    assert_same_episodes(src, tmp_path / "back.zarr")
+    with pytest.raises(ConfigError, match="no stream 'nope'"):
+        export_lerobot(st, tmp_path / "x", state_keys=["nope"])
+    with pytest.raises(ConfigError, match="not a numeric low-dim"):
+        export_lerobot(st, tmp_path / "x", state_keys=["front_image"])
+    export_lerobot(st, tmp_path / "nostate", state_keys=[])
+    assert "observation.state" not in json.loads((tmp_path / "nostate/meta/info.json").read_text())["features"]
+    proc = run_cli("export", str(src), str(tmp_path / "cli"), "--to", "lerobot", "--state-keys", "joint_pos", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["state"] == ["obs/joint_pos"]
+
+
+def _dp_create_indices(ends: np.ndarray, seq: int, pad_before: int, pad_after: int) -> list[tuple[int, ...]]:
+    """Diffusion Policy's SequenceSampler index table, from its documented behaviour: windows
+    of ``seq`` steps start from ``-pad_before`` to ``len - seq + pad_after`` within each episode;
+    the part outside the episode is filled by repeating its first / last row."""
+    out = []
+    start = 0
+    for end in ends:
+        n = int(end) - start
+        for i in range(-pad_before, n - seq + pad_after + 1):
+            b0, b1 = start + max(i, 0), start + min(i + seq, n)
+            s0 = b0 - (start + i)
+            s1 = seq - ((start + i + seq) - b1)
+            out.append((b0, b1, s0, s1))
+        start = int(end)
+    return out
+
+
+def _dp_sample(arr: np.ndarray, b0: int, b1: int, s0: int, s1: int, seq: int) -> np.ndarray:
+    part = arr[b0:b1]
+    if s0 == 0 and s1 == seq:
+        return part
+    full = np.empty((seq, *arr.shape[1:]), arr.dtype)
+    full[s0:s1] = part
+    full[:s0] = part[0]
+    full[s1:] = part[-1]
+    return full
+
+
+@pytest.mark.parametrize("seq,pad_before,pad_after", [(16, 1, 7), (4, 0, 0), (10, 3, 9)])
+def test_dp_zarr_windows_as_its_sampler_draws_them(tmp_path: Path, seq: int, pad_before: int, pad_after: int) -> None:
+    import zarr
+
+    src = _dropout_store(tmp_path / "src.zarr")
+    st = Store.open(src)
+    res = export_dp_zarr(st, tmp_path / "dp.zarr")
+    assert res.extra["final_obs_dropped"] == 2 and res.extra["held_actions"] == 4
+    root = zarr.open_group(str(tmp_path / "dp.zarr"), mode="r")
+    ends = root["meta/episode_ends"][:]
+    data = {k: root["data"][k][:] for k in ("action", "action_valid", "front_image", "joint_pos")}
+    assert np.isfinite(data["action"]).all()
+    # expected windows, built from the store: each episode's rows with an action, edge-padded
+    recs = st.episodes()
+    per_ep = []
+    for rec in recs:
+        x = st.read_episode(rec.id)
+        m = rec.length - 1 if rec.terminal_obs else rec.length
+        ok = x["action_valid"][:m]
+        a = x["action"][:m].copy()
+        for t in np.flatnonzero(~ok):  # held: the last real action before, else the first real one
+            before = np.flatnonzero(ok[:t])
+            a[t] = x["action"][before[-1] if len(before) else np.flatnonzero(ok)[0]]
+        per_ep.append({"action": a, "front_image": x["obs/front_image"][:m], "joint_pos": x["obs/joint_pos"][:m],
+                       "action_valid": ok})
+    windows = _dp_create_indices(ends, seq, pad_before, pad_after)
+    expect_count = sum(max(0, len(e["action"]) - seq + pad_after + pad_before + 1) for e in per_ep)
+    assert len(windows) == expect_count > 0
+    k = 0
+    for e in per_ep:
+        n = len(e["action"])
+        for i in range(-pad_before, n - seq + pad_after + 1):
+            b0, b1, s0, s1 = windows[k]
+            k += 1
+            want_idx = np.clip(np.arange(i, i + seq), 0, n - 1)
+            for key in data:
+                got = _dp_sample(data[key], b0, b1, s0, s1, seq)
+                np.testing.assert_array_equal(got, e[key][want_idx], err_msg=f"{key} window {k}")
+                if key == "action":
+                    assert np.isfinite(got).all()

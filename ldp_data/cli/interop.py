@@ -1,4 +1,4 @@
-"""Interop commands: ``export --to hf|lerobot|dp-zarr``, ``ingest hf``, ``ingest lerobot``."""
+"""Interop commands: ``export --to hf|lerobot|dp-zarr|robomimic``, ``ingest hf``, ``ingest lerobot``."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ class ExportFormat(str, Enum):
     hf = "hf"
     lerobot = "lerobot"
     dp_zarr = "dp-zarr"
+    robomimic = "robomimic"
 
 
 def _progress() -> Progress:
@@ -30,16 +31,21 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
     @app.command("export")
     def export_cmd(
         store: Annotated[Path, typer.Argument(help="Store directory.")],
-        out: Annotated[Path, typer.Argument(help="Output folder (must not exist unless --overwrite).")],
-        to: Annotated[ExportFormat, typer.Option("--to", help="hf | lerobot | dp-zarr.")],
+        out: Annotated[Path, typer.Argument(help="Output folder (robomimic: an .hdf5 file); must not exist unless --overwrite.")],
+        to: Annotated[ExportFormat, typer.Option("--to", help="hf | lerobot | dp-zarr | robomimic.")],
         where: Annotated[str | None, typer.Option("--where", "-w", help="Query selecting episodes (default: all).")] = None,
         split: Annotated[str | None, typer.Option("--split", help="Only episodes in NAME=PART, e.g. default=train.")] = None,
         overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace OUT if it exists.")] = False,
         drop_action_free: Annotated[bool, typer.Option(
-            "--drop-action-free", help="lerobot / dp-zarr need actions: leave action-free episodes out instead of refusing.")] = False,
+            "--drop-action-free", help="lerobot / dp-zarr / robomimic need actions: leave action-free episodes out instead of refusing.")] = False,
         fps: Annotated[float | None, typer.Option("--fps", help="lerobot: frames per second (default: the streams' rate, else 20).")] = None,
         video: Annotated[bool, typer.Option("--video", help="lerobot: cameras as mp4 video features (needs PyAV).")] = False,
         video_codec: Annotated[str, typer.Option("--video-codec", help="lerobot --video: FFmpeg encoder (libsvtav1, libx264).")] = "libsvtav1",
+        state_keys: Annotated[str | None, typer.Option(
+            "--state-keys", help="lerobot: streams concatenated into observation.state, in this order, comma-separated "
+            "(obs/ may be left off; default every low-dim obs/* stream; 'none' for no state feature).")] = None,
+        flip_images: Annotated[bool, typer.Option(
+            "--flip-images", help="robomimic: store frames flipped vertically (robosuite's orientation) instead of upright.")] = False,
         json_out: JsonOpt = False,
     ) -> None:
         """Write the selected episodes in another format (flags travel as columns / metadata).
@@ -48,12 +54,19 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
           ldp-data export lift.zarr lift_hf --to hf
           ldp-data export lift.zarr lift_lerobot --to lerobot --where "has_actions=true" --split default=train
           ldp-data export lift.zarr lift_dp.zarr --to dp-zarr --where "optimal=true" --drop-action-free
+          ldp-data export lift.zarr lift_lr --to lerobot --state-keys robot0_eef_pos,robot0_gripper_qpos
+          ldp-data export lift.zarr lift_export.hdf5 --to robomimic --where "optimal=true"
         """
         from ldp_data.errors import ConfigError
         from ldp_data.store import Store
 
-        if to is not ExportFormat.lerobot and (fps is not None or video):
-            raise ConfigError("--fps and --video apply to --to lerobot only")
+        if to is not ExportFormat.lerobot and (fps is not None or video or state_keys is not None):
+            raise ConfigError("--fps, --video and --state-keys apply to --to lerobot only")
+        if to is not ExportFormat.robomimic and flip_images:
+            raise ConfigError("--flip-images applies to --to robomimic only")
+        keys = None
+        if state_keys is not None:
+            keys = [] if state_keys.strip().lower() == "none" else [k for k in state_keys.split(",") if k.strip()]
         with Store.open(store) as st, _progress() as bar:
             task = bar.add_task(f"export {to.value}", total=None)
             kw = dict(where=where, split=split, overwrite=overwrite, drop_action_free=drop_action_free,
@@ -65,7 +78,12 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             elif to is ExportFormat.lerobot:
                 from ldp_data.interop.lerobot import export_lerobot
 
-                res = export_lerobot(st, out, fps=fps, video=video, video_codec=video_codec, **kw)  # type: ignore[arg-type]
+                res = export_lerobot(st, out, fps=fps, video=video, video_codec=video_codec, state_keys=keys,
+                                     **kw)  # type: ignore[arg-type]
+            elif to is ExportFormat.robomimic:
+                from ldp_data.interop.robomimic import export_robomimic
+
+                res = export_robomimic(st, out, flip_images=flip_images, **kw)  # type: ignore[arg-type]
             else:
                 from ldp_data.interop.dp_zarr import export_dp_zarr
 

@@ -7,6 +7,13 @@ opens it; zarr 3 opens it too. Keys follow DP's robomimic converter: ``obs/<key>
 (``agentview_image``, ``robot0_eef_pos``), ``action`` → ``data/action``; other streams keep their
 name with ``/`` → ``_``.
 
+Every row is a (observation, action) pair DP's sampler may draw, so ``data/action`` holds no NaN:
+an episode's final observation (no action after it) is left out — DP's ``SequenceSampler`` pads
+windows past an episode's end by repeating its last row — and a row without an action inside an
+episode (a teleop dropout) holds the previous valid action with ``data/action_valid`` false
+(:func:`~ldp_data.interop.common.train_rows`). ``meta/final_obs_dropped`` says which episodes
+had their final observation left out.
+
 Storage: images uint8 ``(N, H, W, C)`` channel-last in chunks of one frame, Blosc-lz4 (lossless,
 readable with plain numcodecs — no ``register_codecs()`` needed); low-dim arrays time-chunked at
 about 2 MB, Blosc-lz4. Extra facts go where DP ignores them: ``data/action_valid`` (bool per
@@ -35,6 +42,7 @@ from ldp_data.interop.common import (
     output_dir,
     read_export_steps,
     select_for_export,
+    train_rows,
 )
 from ldp_data.interop.models import DPZarrAttrs
 from ldp_data.models import StreamSpec
@@ -78,7 +86,8 @@ def export_dp_zarr(
         if k in keys or k == "action_valid":
             raise ConfigError(f"{store.path}: streams '{keys.get(k, k)}' and '{name}' both map to DP key data/{k}")
         keys[k] = name
-    n_total = sel.n_frames
+    kept = [r.length - 1 if (r.terminal_obs and r.length > 1) else r.length for r in sel.records]  # upper bound
+    n_total = sum(kept)
     n_eps = len(sel.records)
     if on_total:
         on_total(n_eps)
@@ -104,19 +113,29 @@ def export_dp_zarr(
         }
         writers["action_valid"] = _RowBuffer(valid_arr)
         ends = np.zeros(n_eps, np.int64)
-        row = 0
+        dropped_final = np.zeros(n_eps, bool)
+        row = held = 0
         for e, rec in enumerate(sel.records):
             steps = read_export_steps(store, rec, sel.streams)
-            n = rec.length
+            tr = train_rows(rec, steps, where=str(store.path))
+            m = tr.kept
+            if row + m > n_total:
+                raise ConfigError(f"{store.path}: episode {rec.id}: more rows than its record says")
+            steps["action"] = tr.action
             for k, name in keys.items():
-                writers[k].write(row, steps[name])
-            writers["action_valid"].write(row, steps.get("action_valid", np.zeros(n, bool)))
-            row += n
+                writers[k].write(row, steps[name][:m])
+            writers["action_valid"].write(row, tr.valid)
+            row += m
             ends[e] = row
+            dropped_final[e] = m < rec.length
+            held += tr.held
             if on_episode:
-                on_episode(n)
+                on_episode(rec.length)
         for w in writers.values():
             w.close()
+        if row < n_total:  # a terminal_obs episode whose last row had an action: fewer rows left out
+            for arr in [*arrays.values(), valid_arr]:
+                arr.resize((row, *arr.shape[1:]))
         meta.create_array("episode_ends", data=ends, chunks=(max(n_eps, 1),), compressors=None)
         recs = sel.records
         split_names = sorted({k for r in recs for k in r.splits})
@@ -125,6 +144,7 @@ def export_dp_zarr(
             "is_optimal": np.array([TRISTATE_CODE[r.optimal] for r in recs], np.int8),
             "has_actions": np.array([r.has_actions for r in recs], bool),
             "success": np.array([TRISTATE_CODE[r.success] for r in recs], np.int8),
+            "final_obs_dropped": dropped_final,
         }
         for col, arr in per_episode.items():
             meta.create_array(col, data=arr, chunks=(max(n_eps, 1),), compressors=None)
@@ -146,7 +166,8 @@ def export_dp_zarr(
         ).model_dump(mode="json")
     return ExportResult(format="dp-zarr", out=str(out), episodes=n_eps, frames=row, streams=sel.streams,
                         dropped_action_free=len(sel.dropped_action_free), seconds=time.perf_counter() - t0,
-                        extra={"keys": sorted(keys)})
+                        extra={"keys": sorted(keys), "final_obs_dropped": int(dropped_final.sum()),
+                               "held_actions": held})
 
 
 class _RowBuffer:

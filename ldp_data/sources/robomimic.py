@@ -105,8 +105,9 @@ class RobomimicSource(EpisodeSource):
         masks: dict[str, list[str]] = {}
         if "mask" not in self._f:
             return masks
+        derived = _ldp_export_attrs(self._data.attrs).get("derived_masks") or []
         for key, ds in self._f["mask"].items():
-            if not isinstance(ds, h5py.Dataset):
+            if not isinstance(ds, h5py.Dataset) or key in derived:  # an ldp-data export's split/flag masks
                 continue
             try:
                 masks[key] = [v.decode("utf-8") if isinstance(v, bytes) else str(v) for v in ds[()]]
@@ -236,6 +237,8 @@ class RobomimicSource(EpisodeSource):
         opts = self.opts
         keys = self._obs_keys_for(demo, g)
         final = opts.final_obs and "next_obs" in g and all(k in g["next_obs"] for k in keys) and bool(keys)
+        if "ldp_terminal_obs" in g.attrs and not bool(np.asarray(g.attrs["ldp_terminal_obs"]).item()):
+            final = False  # an ldp-data export of an episode without a final observation
         streams: dict[str, np.ndarray] = {}
         info: dict[str, StreamInfo] = {}
         for key in keys:
@@ -262,12 +265,17 @@ class RobomimicSource(EpisodeSource):
         pad = 1 if final else 0
         if "actions" in g:
             a = g["actions"][()].astype(np.float32)
+            if "action_valid" in g:  # an ldp-data export: rows that held a neighbour's action
+                ok = np.asarray(g["action_valid"][()], dtype=bool).reshape(-1)
+                if ok.shape[0] != a.shape[0]:
+                    raise SourceFieldError(self.path, demo, "action_valid", f"has {ok.shape[0]} steps but actions has {a.shape[0]}")
+                a[~ok] = np.nan
             if pad:
                 a = np.concatenate([a, np.full((1, a.shape[1]), np.nan, np.float32)])
             streams["action"] = a
             info["action"] = StreamInfo(source="actions")
         for src, dst, dtype, fill in (("rewards", "reward", np.float32, np.nan), ("dones", "done", np.bool_, True)):
-            if src in g:
+            if src in g and "ldp_filled" not in g[src].attrs:  # ldp_filled: not data, written for robomimic's loader
                 v = g[src][()].astype(dtype).reshape(n)
                 if pad:
                     v = np.concatenate([v, np.array([fill], dtype=dtype)])
@@ -312,3 +320,15 @@ class RobomimicSource(EpisodeSource):
             terminal_obs=bool(final),
             actions_hidden=opts.no_actions,
         )
+
+
+def _ldp_export_attrs(attrs: Any) -> dict[str, Any]:
+    """``data.attrs['ldp_data']`` of a file that ``export --to robomimic`` wrote, else ``{}``."""
+    value = attrs.get("ldp_data") if "ldp_data" in attrs else None
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", errors="replace")
+    try:
+        d = json.loads(value) if isinstance(value, str) else {}
+    except ValueError:
+        return {}
+    return d if isinstance(d, dict) else {}

@@ -23,6 +23,11 @@ back with ``ldp-data ingest robomimic --flip-images``.
 
 Per-step ``success`` and the terminal row's simulator state have no place in this format and
 are not written (the per-demo ``success`` attribute is).
+
+For ``export --to robomimic`` (:mod:`ldp_data.interop.robomimic`) the writer also takes per-demo
+attributes, a per-step ``action_valid`` dataset, ``fill_missing`` (write ``rewards`` zeros and
+``dones`` 1 on the last step when the episode has none, each marked with an ``ldp_filled``
+attribute so ``ingest robomimic`` leaves them out) and ``mask/<key>`` lists at :meth:`close`.
 """
 
 from __future__ import annotations
@@ -57,8 +62,12 @@ class RobomimicWriter:
         self.count = 0
         self.total = 0
 
-    def add(self, ep: Episode, *, model_xml: str | None = None) -> str:
-        """Write ``ep`` as the next ``demo_<k>``; returns the demo key."""
+    def add(self, ep: Episode, *, model_xml: str | None = None, attrs: dict[str, Any] | None = None,
+            action_valid: np.ndarray | None = None, fill_missing: bool = False) -> str:
+        """Write ``ep`` as the next ``demo_<k>``; returns the demo key.
+
+        ``attrs``: extra demo attributes (dicts and lists as JSON text); ``action_valid``: a
+        ``(N,)`` bool dataset beside ``actions``; ``fill_missing``: rewards / dones when absent."""
         if self._env_args is None and isinstance(ep.attrs.get("env_args"), dict):
             self._env_args = ep.attrs["env_args"]
         s = ep.streams
@@ -88,8 +97,16 @@ class RobomimicWriter:
         g.create_dataset("actions", data=s["action"][:n].astype(np.float64))
         if "reward" in s:
             g.create_dataset("rewards", data=s["reward"][:n].astype(np.float64))
+        elif fill_missing:
+            g.create_dataset("rewards", data=np.zeros(n)).attrs["ldp_filled"] = "zeros: the episode has no reward stream"
         if "done" in s:
             g.create_dataset("dones", data=s["done"][:n].astype(np.int64))
+        elif fill_missing:
+            d = np.zeros(n, np.int64)
+            d[-1] = 1
+            g.create_dataset("dones", data=d).attrs["ldp_filled"] = "1 on the last step: the episode has no done stream"
+        if action_valid is not None:
+            g.create_dataset("action_valid", data=np.asarray(action_valid[:n], dtype=bool))
         if "state" in s:
             g.create_dataset("states", data=s["state"][:n].astype(np.float64))
         g.attrs["num_samples"] = n
@@ -97,18 +114,26 @@ class RobomimicWriter:
             g.attrs["success"] = bool(ep.success)
         if model_xml:
             g.attrs["model_file"] = model_xml
+        for k, v in (attrs or {}).items():
+            g.attrs[k] = json.dumps(v, sort_keys=True) if isinstance(v, (dict, list, tuple)) else v
         self.count += 1
         self.total += n
         return key
 
-    def close(self) -> Path:
-        """Write the file-level attributes and move the finished file into place."""
+    def close(self, *, masks: dict[str, list[str]] | None = None, attrs: dict[str, Any] | None = None,
+              writer: str = "ldp-data") -> Path:
+        """Write ``mask/<key>`` (demo names as byte strings), the file-level attributes, and
+        move the finished file into place."""
         if self._f is None:
             return self.path
+        for key, demos in (masks or {}).items():
+            self._f.create_dataset(f"mask/{key}", data=np.array([d.encode() for d in demos], dtype="S"))
+        for k, v in (attrs or {}).items():
+            self._data.attrs[k] = json.dumps(v, sort_keys=True) if isinstance(v, (dict, list, tuple)) else v
         self._data.attrs["total"] = self.total
         self._data.attrs["env_args"] = json.dumps(self._env_args or {})
         self._data.attrs["image_orientation"] = "flipped" if self.flip_images else "upright"
-        self._data.attrs["writer"] = "ldp-data"
+        self._data.attrs["writer"] = writer
         self._f.close()
         self._f = None
         os.replace(self._tmp, self.path)
