@@ -17,6 +17,7 @@ from ldp_data.interop.common import ingest_with_splits
 from ldp_data.interop.dp_zarr import export_dp_zarr
 from ldp_data.interop.hf import HFSource, export_hf
 from ldp_data.interop.lerobot import LeRobotSource, export_lerobot
+from ldp_data.interop.robomimic import export_robomimic
 from ldp_data.store import Store
 from tests.helpers import assert_one_line_error, run_cli, store_fingerprint
 from tests.interop_fixtures import build_store, make_episode
@@ -827,3 +828,178 @@ def test_dp_zarr_windows_as_its_sampler_draws_them(tmp_path: Path, seq: int, pad
                 np.testing.assert_array_equal(got, e[key][want_idx], err_msg=f"{key} window {k}")
                 if key == "action":
                     assert np.isfinite(got).all()
+
+
+# -- robomimic ------------------------------------------------------------------------------------
+def _robomimic_store(make_robomimic, path: Path, **kw: object) -> Path:  # noqa: ANN001
+    from ldp_data.sources.base import ingest_sources
+    from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
+
+    f = make_robomimic("src.hdf5", **kw)
+    with Store.open_or_create(path, command="ingest robomimic") as st:
+        ingest_sources(st, [lambda: RobomimicSource(str(f), RobomimicOptions(optimality="from-success"))],
+                       command="ingest robomimic", args={})
+    with Store.open(path, mode="a") as st:
+        from ldp_data.curation import split_fractions
+
+        split_fractions(st, "default", val=0.34, seed=0, stratify=[])
+    return path
+
+
+def _ingest_robomimic(f: Path, store_path: Path) -> None:
+    from ldp_data.sources.base import ingest_sources
+    from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
+
+    with Store.open_or_create(store_path, command="ingest robomimic") as st:
+        ingest_sources(st, [lambda: RobomimicSource(str(f), RobomimicOptions())], command="ingest robomimic", args={})
+
+
+def test_robomimic_export_read_back_with_h5py(make_robomimic, tmp_path: Path) -> None:  # noqa: ANN001
+    import h5py
+
+    src = _robomimic_store(make_robomimic, tmp_path / "src.zarr", n_demos=4, length=[9, 12, 7, 10], image_size=16,
+                           success=[True, False, True, True], masks={"better": [0, 2], "worse": [1]})
+    st = Store.open(src)
+    out = tmp_path / "export.hdf5"
+    res = export_robomimic(st, out)
+    assert res.episodes == 4 and res.frames == 9 + 12 + 7 + 10 and res.extra["filled_datasets"] == 0
+    recs = st.episodes()
+    with h5py.File(out, "r") as f:
+        data = f["data"]
+        assert json.loads(data.attrs["env_args"])["env_name"] == "Lift"
+        assert int(data.attrs["total"]) == res.frames
+        demos = sorted(data.keys(), key=lambda k: int(k.split("_")[1]))
+        assert demos == ["demo_0", "demo_1", "demo_2", "demo_3"]
+        for demo, rec in zip(demos, recs, strict=True):
+            g = data[demo]
+            x = st.read_episode(rec.id)
+            n = rec.length - 1  # the final observation is next_obs[-1]
+            assert int(g.attrs["num_samples"]) == n == g["actions"].shape[0]
+            for key in ("agentview_image", "robot0_eye_in_hand_image", "robot0_eef_pos", "object"):
+                np.testing.assert_array_equal(g[f"obs/{key}"][()], x[f"obs/{key}"][:n])
+                np.testing.assert_array_equal(g[f"next_obs/{key}"][()], x[f"obs/{key}"][1:])
+            assert g["actions"].dtype == np.float64 and np.isfinite(g["actions"][()]).all()
+            np.testing.assert_array_equal(g["actions"][()], x["action"][:n].astype(np.float64))
+            np.testing.assert_array_equal(g["rewards"][()], x["reward"][:n].astype(np.float64))
+            np.testing.assert_array_equal(g["dones"][()], x["done"][:n].astype(np.int64))
+            np.testing.assert_array_equal(g["states"][()], x["state"][:n])
+            assert bool(g.attrs["success"]) is rec.success
+            assert int(g.attrs["ldp_optimal"]) == {True: 1, False: 0, None: -1}[rec.optimal]
+            assert g.attrs["ldp_quality"] == (rec.quality or "") and json.loads(g.attrs["ldp_tags"]) == sorted(rec.tags)
+            assert json.loads(g.attrs["ldp_splits"]) == rec.splits and g.attrs["ldp_content_hash"] == rec.content_hash
+        masks = {k: sorted(v.decode() for v in f[f"mask/{k}"][()]) for k in f["mask"]}
+    demo_of = {rec.id: f"demo_{i}" for i, rec in enumerate(recs)}
+    for part in ("train", "val"):
+        assert masks[f"default_{part}"] == sorted(demo_of[r.id] for r in st.episodes(f"split:default={part}"))
+    assert masks["better"] == ["demo_0", "demo_2"] and masks["worse"] == ["demo_1"]
+    assert masks["ldp_quality_better"] == ["demo_0", "demo_2"]
+    assert masks["ldp_optimal"] == ["demo_0", "demo_2", "demo_3"] and masks["ldp_suboptimal"] == ["demo_1"]
+    assert masks["ldp_success"] == ["demo_0", "demo_2", "demo_3"] and masks["ldp_failure"] == ["demo_1"]
+
+
+def test_robomimic_export_ingest_round_trip(make_robomimic, tmp_path: Path) -> None:  # noqa: ANN001
+    src = _robomimic_store(make_robomimic, tmp_path / "src.zarr", n_demos=3, length=[8, 11, 6], image_size=16,
+                           success=[True, False, True], masks={"better": [0]})
+    run_cli("export", str(src), str(tmp_path / "e.hdf5"), "--to", "robomimic", check=True)
+    _ingest_robomimic(tmp_path / "e.hdf5", tmp_path / "back.zarr")
+    a, b = Store.open(src), Store.open(tmp_path / "back.zarr")
+    assert [r.content_hash for r in a.episodes()] == [r.content_hash for r in b.episodes()]
+    for ra, rb in zip(a.episodes(), b.episodes(), strict=True):
+        assert (rb.length, rb.terminal_obs, rb.success, rb.tags) == (ra.length, ra.terminal_obs, ra.success, ra.tags)
+    # the same file again adds nothing: the store recognises the content hashes
+    _ingest_robomimic(tmp_path / "e.hdf5", tmp_path / "back.zarr")
+    assert Store.open(tmp_path / "back.zarr").n_episodes == 3
+
+
+def test_robomimic_export_of_dropouts_without_rewards(tmp_path: Path) -> None:
+    import h5py
+
+    src = _dropout_store(tmp_path / "src.zarr")
+    st = Store.open(src)
+    res = export_robomimic(st, tmp_path / "e.hdf5")
+    assert res.extra["held_actions"] == 4 and res.extra["filled_datasets"] == 6
+    with h5py.File(tmp_path / "e.hdf5", "r") as f:
+        for i, rec in enumerate(st.episodes()):
+            g = f[f"data/demo_{i}"]
+            x = st.read_episode(rec.id)
+            n = rec.length - 1 if rec.terminal_obs else rec.length
+            a = g["actions"][()]
+            assert a.shape[0] == n and np.isfinite(a).all()
+            np.testing.assert_array_equal(g["action_valid"][()], x["action_valid"][:n])
+            np.testing.assert_array_equal(a[x["action_valid"][:n]], x["action"][:n][x["action_valid"][:n]])
+            assert g["rewards"][()].tolist() == [0.0] * n and g["dones"][()].tolist() == [0] * (n - 1) + [1]
+            assert "ldp_filled" in g["rewards"].attrs and "ldp_filled" in g["dones"].attrs
+            if not rec.terminal_obs:  # nothing observed after the last action: robomimic repeats it
+                np.testing.assert_array_equal(g["next_obs/joint_pos"][-1], x["obs/joint_pos"][-1])
+    _ingest_robomimic(tmp_path / "e.hdf5", tmp_path / "back.zarr")
+    b = Store.open(tmp_path / "back.zarr")
+    assert [r.content_hash for r in st.episodes()] == [r.content_hash for r in b.episodes()]
+    assert [sorted(r.tags) for r in b.episodes()] == [sorted(r.tags) for r in st.episodes()]
+
+
+def test_robomimic_export_refusals(tmp_path: Path) -> None:
+    src = build_store(tmp_path / "src.zarr")
+    proc = run_cli("export", str(src), str(tmp_path / "e.hdf5"), "--to", "robomimic")
+    assert_one_line_error(proc, "ConfigError", "have no actions", "--drop-action-free")
+    assert not (tmp_path / "e.hdf5").exists() and not list(tmp_path.glob("*.partial"))
+    run_cli("export", str(src), str(tmp_path / "e.hdf5"), "--to", "robomimic", "--drop-action-free", check=True)
+    proc = run_cli("export", str(src), str(tmp_path / "e.hdf5"), "--to", "robomimic", "--drop-action-free")
+    assert_one_line_error(proc, "ConfigError", "exists", "--overwrite")
+    proc = run_cli("export", str(src), str(src / "x.hdf5"), "--to", "robomimic", "--drop-action-free")
+    assert_one_line_error(proc, "ConfigError", "inside it")
+    with Store.open(src, mode="a") as st:
+        st.update_episodes({"tags": (np.array([0]), [["default_train"]])})
+    with pytest.raises(ConfigError, match="tag 'default_train'"):
+        export_robomimic(Store.open(src), tmp_path / "e2.hdf5", drop_action_free=True)
+    assert not (tmp_path / "e2.hdf5").exists()
+    proc = run_cli("export", str(src), str(tmp_path / "lr"), "--to", "hf", "--state-keys", "eef_pos")
+    assert_one_line_error(proc, "ConfigError", "--state-keys")
+
+
+def _robomimic_importable() -> None:
+    deps = Path(__file__).resolve().parents[1] / "bench" / ".deps"
+    if deps.exists() and str(deps) not in sys.path:
+        sys.path.append(str(deps))
+    try:
+        import robomimic.utils.obs_utils  # noqa: F401
+        from robomimic.utils.dataset import SequenceDataset  # noqa: F401
+    except Exception as exc:  # noqa: BLE001 - any import failure means: not available here
+        pytest.skip(f"robomimic is not importable here ({type(exc).__name__}: {exc}); it is installed for the "
+                    f"benchmarks only (README, Benchmarks)")
+
+
+@pytest.mark.slow
+def test_robomimic_sequence_dataset_reads_export(make_robomimic, tmp_path: Path) -> None:  # noqa: ANN001
+    """robomimic's own loader (benchmark environment only) reads the export: every sample of a
+    10-step window, padding at the episode's end included, equals the store's data."""
+    _robomimic_importable()
+    import robomimic.utils.obs_utils as ObsUtils
+    from robomimic.utils.dataset import SequenceDataset
+
+    src = _robomimic_store(make_robomimic, tmp_path / "src.zarr", n_demos=3, length=[8, 11, 6], image_size=16,
+                           success=[True, True, False])
+    st = Store.open(src)
+    export_robomimic(st, tmp_path / "e.hdf5")
+    ObsUtils.initialize_obs_modality_mapping_from_dict(
+        {"low_dim": ["robot0_eef_pos", "object"], "rgb": ["agentview_image"]})
+    train = st.episodes("split:default=train")
+    ds = SequenceDataset(hdf5_path=str(tmp_path / "e.hdf5"), obs_keys=("agentview_image", "robot0_eef_pos", "object"),
+                         dataset_keys=("actions", "rewards", "dones"), load_next_obs=True, frame_stack=1,
+                         seq_length=10, pad_frame_stack=True, pad_seq_length=True, get_pad_mask=True,
+                         goal_mode=None, hdf5_cache_mode=None, hdf5_use_swmr=True, hdf5_normalize_obs=False,
+                         filter_by_attribute="default_train")
+    assert len(ds) == sum(r.length - 1 for r in train)
+    i = 0
+    for rec in sorted(train, key=lambda r: r.id):
+        x = st.read_episode(rec.id)
+        n = rec.length - 1
+        for t in range(n):
+            item = ds[i]
+            i += 1
+            idx = np.clip(np.arange(t, t + 10), 0, n - 1)  # robomimic pads with the last step
+            np.testing.assert_allclose(item["actions"], x["action"][idx], rtol=0, atol=0)
+            assert np.isfinite(item["actions"]).all()
+            np.testing.assert_array_equal(item["obs"]["robot0_eef_pos"], x["obs/robot0_eef_pos"][idx])
+            np.testing.assert_array_equal(item["obs"]["agentview_image"], x["obs/agentview_image"][idx])
+            np.testing.assert_array_equal(item["next_obs"]["object"], x["obs/object"][idx + 1])
+            assert item["pad_mask"].reshape(-1).tolist() == [bool(k < n) for k in range(t, t + 10)]
