@@ -11,7 +11,7 @@ from pathlib import Path
 
 from pydantic import BaseModel
 
-from ldp_data.interop.models import DPZarrAttrs, HFSidecar, LeRobotSidecar
+from ldp_data.interop.models import DPZarrAttrs, HFSidecar, LeRobotSidecar, RobomimicAttrs
 from ldp_data.models import EpisodeRecord, ProvenanceRecord, StoreInfo, StreamSpec
 from ldp_data.recipes import Recipe
 from ldp_data.sources.teleop.mapping import TeleopMapping
@@ -25,6 +25,7 @@ SCHEMA_MODELS: dict[str, type[BaseModel]] = {
     "interop-hf-sidecar": HFSidecar,
     "interop-lerobot-sidecar": LeRobotSidecar,
     "interop-dp-zarr-attrs": DPZarrAttrs,
+    "interop-robomimic-attrs": RobomimicAttrs,
     "recipe": Recipe,
 }
 

@@ -863,10 +863,15 @@ def test_robomimic_export_read_back_with_h5py(make_robomimic, tmp_path: Path) ->
     out = tmp_path / "export.hdf5"
     res = export_robomimic(st, out)
     assert res.episodes == 4 and res.frames == 9 + 12 + 7 + 10 and res.extra["filled_datasets"] == 0
+    assert res.extra["final_reward_or_state_not_written"] == 0  # robomimic's final rows hold NaN there
     recs = st.episodes()
     with h5py.File(out, "r") as f:
         data = f["data"]
         assert json.loads(data.attrs["env_args"])["env_name"] == "Lift"
+        from ldp_data.interop.models import RobomimicAttrs
+
+        side = RobomimicAttrs.model_validate_json(data.attrs["ldp_data"])
+        assert side.env_args_from_source and "default_train" in side.derived_masks and "better" not in side.derived_masks
         assert int(data.attrs["total"]) == res.frames
         demos = sorted(data.keys(), key=lambda k: int(k.split("_")[1]))
         assert demos == ["demo_0", "demo_1", "demo_2", "demo_3"]

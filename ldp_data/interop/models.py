@@ -82,3 +82,18 @@ class DPZarrAttrs(BaseModel):
     per_episode: list[str] = Field(description="the flat per-episode arrays under meta/")
     tristate: dict[str, bool | None] = Field(description="int8 code -> value for is_optimal / success")
     env_args: Any = Field(default=None, description="robomimic env_args of the first episode's file, if known")
+
+
+class RobomimicAttrs(BaseModel):
+    """``data.attrs['ldp_data']`` (JSON text) of a robomimic export."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    format: Literal["ldp-data-robomimic"] = "ldp-data-robomimic"
+    version: int
+    streams: dict[str, StreamSpec] = Field(description="the store's spec of every selected stream")
+    derived_masks: list[str] = Field(
+        default_factory=list, description="mask/* keys made from splits, flags and quality (not tags)")
+    split_names: list[str] = Field(default_factory=list, description="one mask/<name>_<part> per part")
+    not_written: list[str] = Field(default_factory=list, description="selected streams robomimic has no place for")
+    env_args_from_source: bool = Field(description="env_args came from the source file (else a minimal one)")

@@ -47,6 +47,7 @@ from ldp_data.interop.common import (
     select_for_export,
     train_rows,
 )
+from ldp_data.interop.models import RobomimicAttrs
 from ldp_data.store import Store
 
 WRITER = "ldp-data export"
@@ -125,7 +126,7 @@ def export_robomimic(
     bad = sorted(k for k in names if "/" in k or k in (".", ""))
     if bad:
         raise ConfigError(f"{store.path}: '{bad[0]}' cannot be an HDF5 mask name (no '/')")
-    frames = held = filled = 0
+    frames = held = filled = final_lost = 0
     writer = RobomimicWriter(out, env_args, flip_images=flip_images, overwrite=True)
     try:
         for rec in recs:
@@ -137,6 +138,8 @@ def export_robomimic(
             ep = Episode(streams=streams, source_kind=rec.source_kind, source_uri=rec.source_uri,
                          source_key=rec.source_key, success=rec.success, terminal_obs=m < n)
             filled += ("reward" not in streams) + ("done" not in streams)
+            # a final observation's reward / state (NaN when ingested from robomimic) have no row here
+            final_lost += any(k in data and np.isfinite(data[k][m:]).any() for k in ("reward", "state")) if m < n else 0
             demo = writer.add(ep, action_valid=tr.valid, fill_missing=True, attrs={
                 "ldp_store_id": rec.id, "ldp_content_hash": rec.content_hash, "ldp_task": rec.task,
                 "ldp_optimal": TRISTATE_CODE[rec.optimal], "ldp_success": TRISTATE_CODE[rec.success],
@@ -158,16 +161,17 @@ def export_robomimic(
             held += tr.held
             if on_episode:
                 on_episode(n)
-        writer.close(masks=masks, writer=WRITER, attrs={"ldp_data": {
-            "version": FORMAT_VERSION, "derived_masks": sorted(derived), "env_args_from_source": known,
-            "streams": {s: sel.specs[s].model_dump(mode="json") for s in sel.streams},
-            "not_written": skipped, "split_names": sorted({k for r in recs for k in r.splits}),
-        }})
+        writer.close(masks=masks, writer=WRITER, attrs={"ldp_data": RobomimicAttrs(
+            version=FORMAT_VERSION, derived_masks=sorted(derived), env_args_from_source=known,
+            streams={s: sel.specs[s] for s in sel.streams}, not_written=skipped,
+            split_names=sorted({k for r in recs for k in r.splits}),
+        ).model_dump(mode="json")})
     except BaseException:
         writer.abort()
         raise
     return ExportResult(format="robomimic", out=str(out), episodes=len(recs), frames=frames, streams=sel.streams,
                         dropped_action_free=len(sel.dropped_action_free), seconds=time.perf_counter() - t0,
                         extra={"masks": sorted(masks), "held_actions": held, "filled_datasets": filled,
+                               "final_reward_or_state_not_written": final_lost,
                                "not_written": skipped, "env_args_from_source": known})
 
