@@ -445,13 +445,35 @@ def test_lerobot_dataset_loads_export(tmp_path: Path) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
     except Exception as exc:  # noqa: BLE001 - any import failure means: not available here
         pytest.skip(f"lerobot is not importable here ({type(exc).__name__}: {exc})")
-    src = build_store(tmp_path / "src.zarr", action_free=())
+    from lerobot.datasets.utils import dataset_to_policy_features
+
+    src = _dropout_store(tmp_path / "src.zarr")
     export_lerobot(Store.open(src), tmp_path / "lr")
     ds = LeRobotDataset("local/ldp-export", root=tmp_path / "lr")
     st = Store.open(src)
-    assert len(ds) == st.n_steps and ds.num_episodes == st.n_episodes
+    recs = st.episodes()
+    kept = [r.length - 1 if r.terminal_obs else r.length for r in recs]
+    assert len(ds) == sum(kept) and ds.num_episodes == st.n_episodes
     item = ds[3]
     np.testing.assert_allclose(item["action"].numpy(), st.read_frame("action", 3), rtol=1e-6)
+    # what LeRobot's policies take from the features: one action output, observation.state
+    pf = dataset_to_policy_features(ds.meta.features)
+    assert [k for k, v in pf.items() if v.type.name == "ACTION"] == ["action"]
+    assert pf["observation.state"].shape == (3,) and pf["observation.images.front"].type.name == "VISUAL"
+    # 16-step action windows (DiffusionPolicy's horizon): never NaN, padded past each end
+    win = LeRobotDataset("local/ldp-export", root=tmp_path / "lr",
+                         delta_timestamps={"action": [i / ds.fps for i in range(16)]})
+    start = 0
+    for rec, m in zip(recs, kept, strict=True):
+        x = st.read_episode(rec.id)
+        for t in range(m):
+            it = win[start + t]
+            assert np.isfinite(it["action"].numpy()).all()
+            assert it["action_is_pad"].numpy().tolist() == [t + k >= m for k in range(16)]
+            idx = np.minimum(np.arange(t, t + 16), m - 1)
+            ok = x["action_valid"][idx]
+            np.testing.assert_array_equal(it["action"].numpy()[ok], x["action"][idx][ok])
+        start += m
 
 
 # -- Diffusion Policy zarr ---------------------------------------------------------------------------
