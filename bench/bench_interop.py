@@ -1,8 +1,8 @@
 """Export / import throughput of the interop formats on a generated store.
 
 Builds a store of ``--frames`` steps (default 20,000) with two 64×64 cameras plus low-dim streams
-and actions in a temporary folder, then times, per format: export (store → format) and, for HF
-and LeRobot, import (format → a new store). Prints frames/s.
+and actions in a temporary folder, then times, per format: export (store → format) and, for HF,
+LeRobot and robomimic, import (format → a new store). Prints frames/s.
 
     .venv/bin/python bench/bench_interop.py               # 20,000 frames, 100-step episodes
     .venv/bin/python bench/bench_interop.py --frames 5000 --formats hf
@@ -50,6 +50,8 @@ def build(path: Path, frames: int, length: int, size: int) -> float:
 
 
 def du(path: Path) -> int:
+    if path.is_file():
+        return path.stat().st_size
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
@@ -58,7 +60,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=20000)
     ap.add_argument("--length", type=int, default=100, help="steps per episode")
     ap.add_argument("--size", type=int, default=64, help="camera height = width")
-    ap.add_argument("--formats", default="hf,lerobot,dp-zarr")
+    ap.add_argument("--formats", default="hf,lerobot,dp-zarr,robomimic")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
@@ -66,6 +68,8 @@ def main() -> None:
     from ldp_data.interop.dp_zarr import export_dp_zarr
     from ldp_data.interop.hf import HFSource, export_hf
     from ldp_data.interop.lerobot import LeRobotSource, export_lerobot
+    from ldp_data.interop.robomimic import export_robomimic
+    from ldp_data.sources.robomimic import RobomimicSource
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_interop_"))
     results: dict[str, dict[str, float]] = {}
@@ -74,10 +78,12 @@ def main() -> None:
         s = build(src, args.frames, args.length, args.size)
         print(f"built store: {args.frames} frames, 2 cameras {args.size}x{args.size}, "
               f"{-(-args.frames // args.length)} episodes in {s:.1f} s ({du(src) / 1e6:.1f} MB)")
-        exporters = {"hf": export_hf, "lerobot": export_lerobot, "dp-zarr": export_dp_zarr}
-        importers = {"hf": HFSource, "lerobot": LeRobotSource}
+        exporters = {"hf": export_hf, "lerobot": export_lerobot, "dp-zarr": export_dp_zarr,
+                     "robomimic": export_robomimic}
+        importers = {"hf": HFSource, "lerobot": LeRobotSource,
+                     "robomimic": lambda path, splits: RobomimicSource(str(path))}
         for fmt in [f.strip() for f in args.formats.split(",") if f.strip()]:
-            out = tmp / fmt
+            out = tmp / (f"{fmt}.hdf5" if fmt == "robomimic" else fmt)
             with Store.open(src) as st:
                 t0 = time.perf_counter()
                 res = exporters[fmt](st, out)
