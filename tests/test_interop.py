@@ -1030,3 +1030,23 @@ def test_robomimic_sequence_dataset_reads_export(make_robomimic, tmp_path: Path)
             np.testing.assert_array_equal(item["obs"]["agentview_image"], x["obs/agentview_image"][idx])
             np.testing.assert_array_equal(item["next_obs"]["object"], x["obs/object"][idx + 1])
             assert item["pad_mask"].reshape(-1).tolist() == [bool(k < n) for k in range(t, t + 10)]
+
+
+def test_lerobot_video_export_keeps_the_final_observation(tmp_path: Path) -> None:
+    av = pytest.importorskip("av", reason="PyAV is not installed: video export cannot run here")
+    if "libx264" not in av.codecs_available:
+        pytest.skip("this PyAV has no libx264 encoder")
+    src = build_store(tmp_path / "src.zarr", n=2, action_free=(), cameras=("agentview",), size=32)
+    res = export_lerobot(Store.open(src), tmp_path / "lr", video=True, video_codec="libx264")
+    assert res.extra["final_obs_moved"] == 2
+    eps = pq.read_table(tmp_path / "lr/meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    a = Store.open(src)
+    # the videos hold the frame table's rows only
+    assert [e["videos/observation.images.agentview/to_timestamp"] for e in eps] == [8 / 20, (8 + 9) / 20]
+    ingest("lerobot", tmp_path / "lr", tmp_path / "back.zarr")
+    b = Store.open(tmp_path / "back.zarr")
+    for ra, rb in zip(a.episodes(), b.episodes(), strict=True):
+        assert rb.length == ra.length and rb.terminal_obs
+        x, y = a.read_episode(ra.id), b.read_episode(rb.id)
+        np.testing.assert_array_equal(x["action"], y["action"])
+        np.testing.assert_array_equal(x["obs/agentview_image"][-1], y["obs/agentview_image"][-1])  # PNG: exact
