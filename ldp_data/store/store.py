@@ -19,8 +19,11 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
+import shutil
 import time
 import traceback
+import uuid
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +48,7 @@ from ldp_data.store._table import FLUSH_EVERY, Table, create_columns
 from ldp_data.store.query import Query, as_query
 
 MANAGED_STREAMS = ("action_valid",)
+_BUILD_PREFIX = ".{name}.ldp-new-"  # hidden sibling a new store is built in before its rename
 LOWDIM_CHUNK = 4096
 
 
@@ -123,6 +127,7 @@ class Store:
         self._local_root = None if "://" in path else Path(path)
         self._appenders: dict[str, DirectAppender | None] = {}
         self._readers: dict[str, DirectReader | None] = {}
+        self._created: str | None = None  # "path" / "dir" when this process created the store
         if writable:
             self._recover()
 
@@ -135,18 +140,30 @@ class Store:
         image_codec: str = "zstd:3",
         frames_per_chunk: int = 1,
         steps_per_shard: int = 256,
+        command: str = "create",
     ) -> Store:
+        """Create a new, empty store at ``path`` (which must not exist, or be an empty directory).
+
+        Creation is atomic: the store is built in a hidden sibling directory and renamed into
+        place only once its commit point is written, so a kill during creation leaves either no
+        store or a whole empty one, never a bare zarr group. ``command`` is what the writer lock
+        names while this process holds it.
+        """
         p = Path(path)
-        if p.exists() and any(p.iterdir()):
+        if p.exists() and (not p.is_dir() or any(p.iterdir())):
             raise StoreError(f"{p}: exists and is not empty; open it instead of creating it")
         if steps_per_shard % frames_per_chunk:
             raise StoreError("steps_per_shard must be a multiple of frames_per_chunk")
         make_codec(image_codec)
-        p.mkdir(parents=True, exist_ok=True)
-        lock = WriterLock(p)
-        lock.acquire("create")
+        existed = p.exists()
+        p.parent.mkdir(parents=True, exist_ok=True)
+        _remove_abandoned_builds(p)
+        tmp = p.parent / f"{_BUILD_PREFIX.format(name=p.name)}{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir()
+        lock = WriterLock(tmp)
+        lock.acquire(command)
         try:
-            root = zarr.open_group(str(p), mode="a", zarr_format=3)
+            root = zarr.open_group(str(tmp), mode="a", zarr_format=3)
             data = root.create_group("data")
             data.create_array("action_valid", shape=(0,), dtype=bool, chunks=(LOWDIM_CHUNK,), fill_value=False)
             meta = root.create_group("meta")
@@ -157,10 +174,20 @@ class Store:
                              frames_per_chunk=frames_per_chunk, steps_per_shard=steps_per_shard)
             info.streams["action_valid"] = StreamSpec(dtype="bool", shape=[], kind="mask", codec="zstd:3")
             root.attrs["ldp_data"] = info.model_dump(mode="json")
+            try:
+                os.rename(tmp, p)  # replaces an empty directory; fails if another writer got there first
+            except OSError:
+                raise StoreError(f"{p}: another process created a store here at the same time; "
+                                 "rerun to add to it") from None
+            lock.path = p / lock.path.name  # the flock is on the file, which moved with the directory
+            root = zarr.open_group(str(p), mode="r+", zarr_format=3)
         except BaseException:
             lock.release()
+            shutil.rmtree(tmp, ignore_errors=True)
             raise
-        return cls(root, str(p), writable=True, lock=lock)
+        st = cls(root, str(p), writable=True, lock=lock)
+        st._created = "dir" if existed else "path"
+        return st
 
     @classmethod
     def open(cls, path: str | Path, mode: str = "r", *, command: str = "") -> Store:
@@ -187,10 +214,13 @@ class Store:
 
     @classmethod
     def open_or_create(cls, path: str | Path, *, command: str = "", **create_kw: Any) -> Store:
+        """Open ``path`` for writing, or create it. A store this call created is removed again
+        (the path left as it was) when the ``with`` block ends in an error before any episode
+        was committed: a failed first ingest leaves nothing behind."""
         p = Path(path)
         if (p / "zarr.json").exists():
             return cls.open(p, mode="a", command=command)
-        return cls.create(p, **create_kw)
+        return cls.create(p, command=command or "create", **create_kw)
 
     def close(self) -> None:
         if self.writable and self._lock is not None:
@@ -204,8 +234,14 @@ class Store:
     def __enter__(self) -> Store:
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        failed_new = exc_type is not None and self._created is not None and self.writable \
+            and self.info.commit.n_episodes == 0
         self.close()
+        if failed_new and self._local_root is not None:
+            shutil.rmtree(self._local_root, ignore_errors=True)
+            if self._created == "dir":
+                self._local_root.mkdir(exist_ok=True)
 
     def _data_array(self, name: str) -> zarr.Array:
         arr = self._arrays.get(name)
@@ -416,6 +452,7 @@ class Store:
     def append_episode(self, ep: Episode) -> AppendResult:
         """Validate and append one episode atomically; a duplicate (same hash) adds nothing."""
         self._check_writable()
+        ep = ep.without_empty_streams()
         ep.validate()
         digest = ep.content_hash()
         dup = self.find_hash(digest)
@@ -665,6 +702,29 @@ class Store:
 
 
 _POOL: Any = None
+
+
+def _remove_abandoned_builds(p: Path) -> None:
+    """Delete hidden build directories of ``p`` left by a creator that was killed (their lock
+    is free); a build another live process holds is left alone."""
+    import fcntl
+
+    for d in p.parent.glob(_BUILD_PREFIX.format(name=p.name) + "*"):
+        lockfile = d / ".ldp-lock"
+        try:
+            fd = os.open(lockfile, os.O_RDWR)
+        except OSError:  # no lock file: killed before taking it, or a creator just starting
+            with contextlib.suppress(OSError):
+                if time.time() - d.stat().st_mtime > 60:
+                    shutil.rmtree(d, ignore_errors=True)
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        os.close(fd)
 
 
 def _pool() -> Any:
