@@ -17,6 +17,7 @@ fills NaN rows and a False mask for it).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass, field
@@ -72,6 +73,16 @@ class Episode:
         a = self.streams.get("action")
         return a is not None and bool(np.isfinite(a).all(axis=tuple(range(1, a.ndim))).any())
 
+    def without_empty_streams(self) -> Episode:
+        """This episode less its zero-width streams (e.g. the gripper joints of a robot without
+        a gripper, shape ``(T, 0)``): they hold no values, so dropping them loses nothing."""
+        empty = [k for k, v in self.streams.items()
+                 if isinstance(v, np.ndarray) and v.ndim > 1 and v.shape[0] > 0 and v.size == 0]
+        if not empty:
+            return self
+        return dataclasses.replace(self, streams={k: v for k, v in self.streams.items() if k not in empty},
+                                   stream_info={k: v for k, v in self.stream_info.items() if k not in empty})
+
     def validate(self) -> None:
         """Check lengths, dtypes and finiteness; raise a one-line error naming the field."""
         where = f"{self.source_uri}: {self.source_key}"
@@ -118,5 +129,6 @@ class Episode:
         for name in sorted(self.streams):
             arr = np.ascontiguousarray(self.streams[name])
             h.update(json.dumps([name, str(arr.dtype), list(arr.shape)]).encode())
-            h.update(memoryview(arr).cast("B"))
+            if arr.size:
+                h.update(memoryview(arr).cast("B"))
         return h.hexdigest()

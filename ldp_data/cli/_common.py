@@ -47,3 +47,9 @@ def fail(message: str) -> None:
 
 def print_json(obj: Any) -> None:
     sys.stdout.write(json.dumps(obj, indent=2, default=str) + "\n")
+
+
+def print_warnings(summary: dict[str, Any]) -> None:
+    """Print an ingest summary's named warnings, one line each, on the console (stderr)."""
+    for w in summary.get("warnings") or ():
+        console.print(f"[yellow]warning:[/yellow] {w}", highlight=False, soft_wrap=True)

@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from ldp_data.cli._common import console, print_json
+from ldp_data.cli._common import console, print_json, print_warnings
 
 StoreOpt = Annotated[Path, typer.Option("--store", "-s", help="Store directory (created if missing).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
@@ -104,6 +104,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
                     on_episode=lambda ep: bar.advance(tid),
                 )
         d = summary.as_dict()
+        print_warnings(d)
         if json_out:
             print_json(d)
         else:

@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from ldp_data.cli._common import console, print_json
+from ldp_data.cli._common import console, print_json, print_warnings
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
 StoreOpt = Annotated[Path, typer.Option("--store", "-s", help="Store directory (created if missing).")]
@@ -97,6 +97,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             d = ingest_with_splits(st, [factory], splits, command=command, args={"path": str(path)},
                                    on_total=lambda n: bar.update(task, total=n),
                                    on_episode=lambda ep: bar.advance(task))
+        print_warnings(d)
         if json_out:
             print_json(d)
         else:

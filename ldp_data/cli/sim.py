@@ -8,7 +8,7 @@ from typing import Annotated, Any
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from ldp_data.cli._common import console, print_json
+from ldp_data.cli._common import console, print_json, print_warnings
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
 
@@ -62,6 +62,9 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes (one env each).")] = 1,
         max_demos: Annotated[int | None, typer.Option("--max-demos", help="Render only the first N demos per file.")] = None,
         tag: Annotated[list[str] | None, typer.Option("--tag", help="Extra tag for every episode (repeatable).")] = None,
+        strict_replay: Annotated[bool, typer.Option(
+            "--strict-replay", help="Fail when a replay's success disagrees with the file (default: store the "
+            "episode with optimal unknown and warn).")] = False,
         json_out: JsonOpt = False,
     ) -> None:
         """Render observations for state-only files by replaying their simulator states.
@@ -89,6 +92,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             model=model,
             max_demos=max_demos,
             tags=tuple(tag or ()),
+            strict_replay=strict_replay,
         )
         from ldp_data.sim.replay import read_state_file
 
@@ -103,12 +107,16 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
                     on_episode=lambda ep: bar.update(tid, advance=1, note=f"{ep.source_key} ({ep.length} steps)"),
                 )
         d = summary.as_dict()
+        print_warnings(d)
         if json_out:
             print_json(d)
         else:
             fps = f", {d['frames_per_s']} frames/s" if d["frames_per_s"] else ""
             console.print(f"rendered {d['added']} demos ({d['steps_added']} steps{fps}) from {d['files']} file(s); "
                           f"{d['skipped_already_stored']} already in the store")
+            if d["replay_mismatches"]:
+                console.print(f"{d['replay_mismatches']} replay(s) did not reproduce the recorded success: stored "
+                              "with optimal unknown (--strict-replay makes this an error)")
 
     @app.command("rollout")
     def rollout_cmd(

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from ldp_data.cli._common import console, print_json
+from ldp_data.cli._common import console, print_json, print_warnings
 
 StoreArg = Annotated[Path, typer.Option("--store", "-s", help="Store directory (created if missing).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
@@ -55,6 +55,8 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         tag: Annotated[list[str] | None, typer.Option("--tag", help="Extra tag for every episode (repeatable).")] = None,
         image_codec: Annotated[str, typer.Option("--image-codec", help="For a new store: zstd:N (lossless) | none (raw frames).")] = "zstd:3",
         frames_per_chunk: Annotated[int, typer.Option("--frames-per-chunk", help="For a new store: frames per image chunk.")] = 1,
+        state_only: Annotated[bool, typer.Option(
+            "--state-only", help="Accept files without obs/ (states and actions only); default: refuse them.")] = False,
         json_out: JsonOpt = False,
     ) -> None:
         """Ingest robomimic HDF5 files (demos, or rollouts in robomimic format).
@@ -75,6 +77,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             final_obs=not no_final_obs,
             task=task,
             extra_tags=tuple(tag or ()),
+            state_only=state_only,
         )
         args = {"files": [str(f) for f in files], "options": {k: v for k, v in vars(opts).items()}}
         with Store.open_or_create(store, command="ingest robomimic", image_codec=image_codec,
@@ -88,6 +91,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
                     on_episode=lambda ep: bar.advance(task_id),
                 )
         d = summary.as_dict()
+        print_warnings(d)
         if json_out:
             print_json(d)
         else:

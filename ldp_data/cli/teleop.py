@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from ldp_data.cli._common import console, print_json
+from ldp_data.cli._common import console, print_json, print_warnings
 
 MappingOpt = Annotated[Path | None, typer.Option("--mapping", "-m", help="Topic mapping (YAML); see docs/teleop.md.")]
 StoreOpt = Annotated[Path | None, typer.Option("--store", "-s", help="Store directory (created if missing).")]
@@ -113,6 +113,7 @@ def _ingest(paths: list[Path], kind: str, mapping: Path | None, store: Path | No
                                  on_episode=on_episode)
     d = summary.as_dict()
     d["episodes"] = episodes
+    print_warnings(d)
     if json_out:
         print_json(d)
         return

@@ -60,6 +60,7 @@ class RenderOptions:
     model: str = "auto"  # auto | stored | default: which MJCF model to replay in
     max_demos: int | None = None  # render only the first N demos of each file
     tags: Sequence[str] = ()
+    strict_replay: bool = False  # a replay whose success disagrees with the file's record is an error
 
 
 @dataclass
@@ -73,6 +74,8 @@ class DemoJob:
     model_note: str
     file_format: str  # "robomimic" | "robosuite-raw"
     demo_attrs: dict[str, Any]
+    recorded_success: bool | None = None  # what the file records (success attr, dones, rewards)
+    recorded_from: str = ""
 
 
 # -- reading state files -----------------------------------------------------------------------
@@ -168,8 +171,40 @@ def read_state_file(path: str | Path, opts: RenderOptions) -> list[DemoJob]:
                     demo_attrs[k] = _text(v)
                 elif isinstance(v, np.generic):
                     demo_attrs[k] = v.item()
-            jobs.append(DemoJob(file, demo, spec, xml, note, fmt, demo_attrs))
+            recorded, recorded_from = _recorded_success(g)
+            jobs.append(DemoJob(file, demo, spec, xml, note, fmt, demo_attrs, recorded, recorded_from))
     return jobs
+
+
+def _recorded_success(g: Any) -> tuple[bool | None, str]:
+    """The success a demo group records: its ``success`` attribute, else ``dones[-1]``, else
+    ``max(rewards) >= 1``; ``(None, "")`` when it records none."""
+    if "success" in g.attrs:
+        try:
+            return bool(np.asarray(g.attrs["success"]).item()), "success attribute"
+        except (TypeError, ValueError):
+            pass
+    for name, how in (("dones", "last done"), ("rewards", "max reward")):
+        if name in g and getattr(g[name], "size", 0):
+            v = np.asarray(g[name][()])
+            return (bool(v.reshape(-1)[-1]) if name == "dones" else bool(v.max() >= 1.0)), how
+    return None, ""
+
+
+def replay_check(job: DemoJob, replayed: bool, opts: RenderOptions) -> dict[str, Any] | None:
+    """Compare the replayed success with what the file records (or, for demos stored as
+    optimal with no record, the success a demo should end in); ``None`` when they agree."""
+    expected, why = job.recorded_success, job.recorded_from
+    if expected is None:
+        if opts.optimal is not True:
+            return None
+        expected, why = True, "a demo stored as optimal should end in success"
+    if replayed == expected:
+        return None
+    note = (f"{job.file}: {job.demo}: success: the replay {'succeeds' if replayed else 'never succeeds'} but "
+            f"the file says {'success' if expected else 'failure'} ({why}); task progress may not be part of "
+            "the simulator state")
+    return {"replayed_success": replayed, "expected_success": expected, "expected_from": why, "note": note}
 
 
 def _sha1(text: str) -> str:
@@ -320,6 +355,9 @@ def render_demo(job: DemoJob, opts: RenderOptions) -> Episode:
     info["action"] = StreamInfo(source="actions", units="normalized",
                                 names=["dx", "dy", "dz", "drx", "dry", "drz", "gripper"] if actions.shape[1] == 7 else None)
     info["state"] = StreamInfo(source="states", units="mujoco flattened state")
+    check = replay_check(job, bool(success.any()), opts)
+    if check and opts.strict_replay:
+        raise SimError(check["note"] + " (--strict-replay)")
     attrs = {
         "env_args": job.spec.env_args(),
         "file_format": job.file_format,
@@ -330,14 +368,16 @@ def render_demo(job: DemoJob, opts: RenderOptions) -> Episode:
         "dropped_env_kwargs": job.spec.dropped_kwargs,
         "rows": "N recorded states + 1 terminal row (the state after stepping the last action)",
     }
+    if check:
+        attrs["replay_check"] = check
     return Episode(
         streams=streams,
         source_kind=SOURCE_KIND,
         source_uri=job.file,
         source_key=f"data/{job.demo}",
         task=task_name(job.spec.env_name),
-        optimal=opts.optimal,
-        success=bool(success.any()),
+        optimal=None if check else opts.optimal,  # a replay that does not reproduce the demo: unknown
+        success=None if check else bool(success.any()),
         tags=sorted(set(opts.tags)),
         attrs=attrs,
         stream_info=info,
@@ -483,6 +523,8 @@ class RenderSummary:
     steps_added: int = 0
     seconds: float = 0.0
     frames: int = 0
+    replay_mismatches: int = 0
+    warnings: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -496,6 +538,8 @@ class RenderSummary:
             "frames_rendered": self.frames,
             "seconds": round(self.seconds, 2),
             "frames_per_s": round(self.frames / self.seconds, 2) if self.seconds else None,
+            "replay_mismatches": self.replay_mismatches,
+            "warnings": list(self.warnings),
         }
 
 
@@ -534,7 +578,8 @@ def render_into_store(
         return summary
     validate_jobs(todo, opts)
     args = {"files": [str(f) for f in files], "cameras": list(opts.cameras), "image_size": list(opts.image_size),
-            "obs_keys": list(opts.obs_keys), "optimal": opts.optimal, "model": opts.model, "workers": workers}
+            "obs_keys": list(opts.obs_keys), "optimal": opts.optimal, "model": opts.model, "workers": workers,
+            "strict_replay": opts.strict_replay}
     before = store.snapshot()
     t0 = time.perf_counter()
     with store.operation("ingest render", args) as op:
@@ -547,6 +592,10 @@ def render_into_store(
                     summary.added.append(int(res.id))
                     summary.steps_added += ep.length
                 summary.frames += ep.length * len(opts.cameras)
+                check = ep.attrs.get("replay_check")
+                if check and not res.duplicate:
+                    summary.replay_mismatches += 1
+                    summary.warnings.append(check["note"] + "; stored with optimal and success unknown")
                 if on_episode:
                     on_episode(ep)
         except (SimError, SourceError):

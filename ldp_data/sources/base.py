@@ -51,6 +51,17 @@ class EpisodeSource(ABC):
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release file handles; safe to call twice."""
 
+    def warn(self, message: str) -> None:
+        """Record a problem the ingest goes on past (printed by the CLI, kept in the provenance
+        record). ``message`` names the file and field, like an error line."""
+        ws = self.__dict__.setdefault("_warnings", [])
+        if message not in ws:
+            ws.append(message)
+
+    @property
+    def warnings(self) -> list[str]:
+        return list(self.__dict__.get("_warnings", []))
+
 
 def open_hdf5(path: str, what: str) -> h5py.File:
     """Open ``path`` read-only as HDF5, or raise a one-line :class:`SourceError` saying why not."""
@@ -113,6 +124,11 @@ class IngestSummary:
     added: list[int] = field(default_factory=list)
     duplicates: list[dict[str, Any]] = field(default_factory=list)
     steps_added: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+    def warn(self, message: str) -> None:
+        if message not in self.warnings:
+            self.warnings.append(message)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -123,6 +139,7 @@ class IngestSummary:
             "steps_added": self.steps_added,
             "added_ids": self.added,
             "duplicate_of": self.duplicates,
+            "warnings": list(self.warnings),
         }
 
 
@@ -149,6 +166,8 @@ def ingest_sources(
             with make() as src:
                 src.validate()
                 total += len(src.episode_keys())
+                for w in src.warnings:
+                    summary.warn(w)
         if on_total:
             on_total(total)
         before = store.snapshot()
@@ -171,6 +190,8 @@ def ingest_sources(
                                 summary.steps_added += ep.length
                             if on_episode:
                                 on_episode(ep)
+                        for w in src.warnings:
+                            summary.warn(w)
             except BaseException:
                 store.rollback(before)
                 raise

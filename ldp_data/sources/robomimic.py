@@ -28,6 +28,48 @@ Optimality = Literal["optimal", "suboptimal", "unknown", "from-success"]
 QUALITY_KEYS = ("better", "okay", "worse")
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
 _OPERATOR_RE = re.compile(r"^(better|okay|worse)_operator_(\d+)$")
+MAX_STEPS = 100_000_000  # more steps than any real demo: a larger declared length is a corrupt header
+
+
+def flat_datasets(g: h5py.Group, prefix: str = "") -> list[tuple[str, h5py.Dataset]]:
+    """Every dataset below ``g`` as ``(relative/path, dataset)``, nested groups flattened."""
+    out: list[tuple[str, h5py.Dataset]] = []
+    for name, item in g.items():
+        rel = f"{prefix}{name}"
+        if isinstance(item, h5py.Group):
+            out.extend(flat_datasets(item, rel + "/"))
+        elif isinstance(item, h5py.Dataset):
+            out.append((rel, item))
+    return out
+
+
+def stored_fraction_problem(ds: h5py.Dataset) -> str | None:
+    """Why a dataset's declared shape is not backed by data in the file, or None.
+
+    A header can declare any length (say 10^12 rows) without the file holding it; reading it
+    would allocate the declared size. HDF5 allocates storage only when data is written, so a
+    dataset with fewer stored chunks (or bytes) than its shape needs was never written whole.
+    """
+    if ds.size == 0:
+        return None
+    try:
+        if ds.chunks is None:
+            layout = ds.id.get_create_plist().get_layout()
+            if layout == h5py.h5d.COMPACT:
+                return None
+            stored = ds.id.get_storage_size()
+            if stored < ds.nbytes:
+                return f"declares shape {ds.shape} ({ds.nbytes:,} bytes) but the file stores {stored:,} bytes of it"
+            return None
+        need = 1
+        for dim, c in zip(ds.shape, ds.chunks, strict=True):
+            need *= -(-dim // c)
+        have = ds.id.get_num_chunks()
+    except (OSError, RuntimeError, ValueError) as exc:
+        return f"storage cannot be read (truncated or corrupt?): {exc}"
+    if have < need:
+        return f"declares shape {ds.shape} but the file stores only {have:,} of its {need:,} chunks"
+    return None
 
 
 @dataclass
@@ -42,6 +84,7 @@ class RobomimicOptions:
     task: str | None = None  # default: env_args.env_name
     source_kind: str = "robomimic"
     extra_tags: Sequence[str] = field(default_factory=tuple)
+    state_only: bool = False  # accept a file with no obs/ (states and actions only)
 
     def __post_init__(self) -> None:
         if self.optimality not in ("optimal", "suboptimal", "unknown", "from-success"):
@@ -50,6 +93,8 @@ class RobomimicOptions:
             )
         if self.success_from not in ("auto", "attr", "rewards", "dones", "none"):
             raise ConfigError(f"success_from must be auto, attr, rewards, dones or none, got '{self.success_from}'")
+        if self.state_only and (self.image_size or self.obs_keys):
+            raise ConfigError("--state-only stores states and actions only: --image-size / --obs-keys do not apply")
 
 
 def demo_keys_sorted(names: Sequence[str]) -> list[str]:
@@ -86,8 +131,23 @@ class RobomimicSource(EpisodeSource):
             self._data = self._f["data"]
             self._demos = demo_keys_sorted(list(self._data.keys()))
             self._env_args = _attr_json(self._data.attrs.get("env_args")) if "env_args" in self._data.attrs else None
+            if self._env_args is not None and not isinstance(self._env_args, dict):
+                text = str(self._env_args)
+                text = text if len(text) <= 60 else text[:57] + "..."
+                if not self.opts.task:
+                    raise SourceFieldError(self.path, "data", "env_args",
+                                           f"is not a JSON object ({text!r}); pass --task to name the task")
+                self.warn(f"{self.path}: data: env_args: is not a JSON object ({text!r}); kept as text, "
+                          f"task '{self.opts.task}' from --task")
             self._file_attrs = {k: _attr_json(v) for k, v in self._data.attrs.items()}
             self._masks = self._read_masks()
+            present = set(self._demos)
+            for key, members in self._masks.items():
+                missing = [m for m in members if m not in present]
+                if missing:
+                    more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+                    self.warn(f"{self.path}: mask/{key}: names {missing[0]}{more}, which the file does not "
+                              "have; the tag is set on the demos that exist")
         except SourceError:
             self._f.close()
             raise
@@ -127,7 +187,9 @@ class RobomimicSource(EpisodeSource):
                 raise SourceFieldError(self.path, demo, "obs", "missing (this file has no observations; "
                                        "render them from states with 'ldp-data ingest render')")
             return []
-        present = list(g["obs"].keys())
+        if not isinstance(g["obs"], h5py.Group):
+            raise SourceFieldError(self.path, demo, "obs", "is not a group")
+        present = [k for k, _ in flat_datasets(g["obs"])]
         return list(self.opts.obs_keys) if self.opts.obs_keys else present
 
     def validate(self) -> None:
@@ -149,33 +211,67 @@ class RobomimicSource(EpisodeSource):
                 missing = sorted(set(first_keys) - set(keys))
                 if missing:
                     raise SourceFieldError(self.path, demo, f"obs/{missing[0]}", f"missing (present in {first_demo})")
+                extra = sorted(set(keys) - set(first_keys))
+                if extra:
+                    raise SourceFieldError(self.path, first_demo, f"obs/{extra[0]}", f"missing (present in {demo})")
+        if not first_keys and not self.opts.state_only:
+            raise SourceFieldError(
+                self.path, first_demo, "obs",
+                "missing: a state-only file (states and actions, no observations, like a raw robosuite demo); "
+                "render observations with 'ldp-data ingest render', or pass --state-only to store it without them")
+
+    def _dataset(self, demo: str, g: h5py.Group, name: str) -> h5py.Dataset:
+        ds = g[name]
+        if not isinstance(ds, h5py.Dataset):
+            raise SourceFieldError(self.path, demo, name, "is a group, expected a dataset")
+        problem = stored_fraction_problem(ds)
+        if problem:
+            raise SourceFieldError(self.path, demo, name, problem)
+        return ds
+
+    def _check_finite(self, demo: str, name: str, ds: h5py.Dataset) -> None:
+        if not np.issubdtype(ds.dtype, np.floating):
+            return
+        vals = ds[()]
+        bad = ~np.isfinite(vals.reshape(vals.shape[0], -1)).all(axis=1) if vals.ndim else ~np.isfinite(vals)
+        if np.any(bad):
+            t = int(np.flatnonzero(bad)[0])
+            raise SourceFieldError(self.path, demo, name, f"NaN/inf at step {t} ({int(bad.sum())} steps)")
 
     def _validate_demo(self, demo: str) -> None:
         g = self._data[demo]
         if not isinstance(g, h5py.Group):
             raise SourceFieldError(self.path, demo, demo, "is not a group")
-        n = None
-        if "actions" in g:
-            a = g["actions"]
-            if a.ndim != 2:
-                raise SourceFieldError(self.path, demo, "actions", f"expected (N, A), got shape {a.shape}")
-            n = a.shape[0]
-            if not np.issubdtype(a.dtype, np.number):
-                raise SourceFieldError(self.path, demo, "actions", f"expected numbers, got {a.dtype}")
-            vals = a[()]
-            bad = ~np.isfinite(vals).all(axis=1)
-            if bad.any():
-                t = int(np.flatnonzero(bad)[0])
-                raise SourceFieldError(self.path, demo, "actions", f"NaN/inf at step {t} ({int(bad.sum())} steps)")
-        for key in self._obs_keys_for(demo, g):
+        # shapes first, from metadata only: nothing is read before every length is known to fit
+        if "actions" not in g:
+            raise SourceFieldError(self.path, demo, "actions", "missing (a robomimic demo has one action per step)")
+        a = self._dataset(demo, g, "actions")
+        if a.ndim != 2:
+            raise SourceFieldError(self.path, demo, "actions", f"expected (N, A), got shape {a.shape}")
+        n = a.shape[0]
+        if n == 0:
+            raise SourceFieldError(self.path, demo, "actions", "zero steps")
+        if n > MAX_STEPS:
+            raise SourceFieldError(self.path, demo, "actions", f"declares {n:,} steps (corrupt header?)")
+        if not np.issubdtype(a.dtype, np.number):
+            raise SourceFieldError(self.path, demo, "actions", f"expected numbers, got {a.dtype}")
+        if "num_samples" in g.attrs:
+            try:
+                declared = int(np.asarray(g.attrs["num_samples"]).item())
+            except (TypeError, ValueError):
+                raise SourceFieldError(self.path, demo, "num_samples", "attribute is not an integer") from None
+            if declared != n:
+                raise SourceFieldError(self.path, demo, "num_samples",
+                                       f"attribute says {declared} steps but actions has {n}")
+        keys = self._obs_keys_for(demo, g)
+        obs: list[tuple[str, h5py.Dataset]] = []
+        for key in keys:
             if key not in g["obs"]:
                 raise SourceFieldError(self.path, demo, f"obs/{key}", "missing")
-            ds = g["obs"][key]
-            if n is None:
-                n = ds.shape[0]
-            if ds.shape[0] != n:
+            ds = self._dataset(demo, g, f"obs/{key}")
+            if ds.ndim == 0 or ds.shape[0] != n:
                 raise SourceFieldError(self.path, demo, f"obs/{key}",
-                                       f"has {ds.shape[0]} steps but actions has {n}")
+                                       f"has {ds.shape[0] if ds.ndim else 0} steps but actions has {n}")
             if key.endswith("_image"):
                 if ds.dtype != np.uint8:
                     raise SourceFieldError(self.path, demo, f"obs/{key}", f"images must be uint8, got {ds.dtype}")
@@ -186,21 +282,56 @@ class RobomimicSource(EpisodeSource):
             elif not np.issubdtype(ds.dtype, np.number):
                 raise SourceFieldError(self.path, demo, f"obs/{key}", f"expected numbers, got {ds.dtype}")
             if self.opts.final_obs and "next_obs" in g and key in g["next_obs"]:
-                nxt = g["next_obs"][key]
+                nxt = self._dataset(demo, g, f"next_obs/{key}")
                 if nxt.shape != ds.shape:
                     raise SourceFieldError(self.path, demo, f"next_obs/{key}",
                                            f"shape {nxt.shape} differs from obs/{key} {ds.shape}")
-        for name in ("rewards", "dones", "states"):
-            if name in g and n is not None and g[name].shape[0] != n:
-                raise SourceFieldError(self.path, demo, name, f"has {g[name].shape[0]} steps but actions has {n}")
-        if n is None:
-            raise SourceFieldError(self.path, demo, "actions", "missing, and no obs to take the length from")
-        if n == 0:
-            raise SourceFieldError(self.path, demo, "actions", "zero steps")
+            obs.append((f"obs/{key}", ds))
+        for name in ("rewards", "dones"):
+            if name in g:
+                ds = self._dataset(demo, g, name)
+                if ds.size != n:
+                    raise SourceFieldError(self.path, demo, name, f"has {ds.size} values but actions has {n} steps")
+                if not (np.issubdtype(ds.dtype, np.number) or ds.dtype == np.bool_):
+                    raise SourceFieldError(self.path, demo, name, f"expected numbers, got {ds.dtype}")
+        for name, ds in self._state_datasets(demo, g):
+            if ds.ndim == 0 or ds.shape[0] != n:
+                raise SourceFieldError(self.path, demo, name,
+                                       f"has {ds.shape[0] if ds.ndim else 0} steps but actions has {n}")
+        # then values
+        self._check_finite(demo, "actions", a)
+        for name, ds in obs:
+            if not name.endswith("_image"):
+                self._check_finite(demo, name, ds)
         if self.opts.optimality == "from-success" and self._success(demo, g) is None:
             raise SourceFieldError(self.path, demo, "success",
                                    "--optimality from-success, but the file records no success for this demo "
                                    "(no 'success' attribute; try --success-from rewards)")
+
+    def _state_datasets(self, demo: str, g: h5py.Group) -> list[tuple[str, h5py.Dataset]]:
+        """``states`` as one dataset, or a nested group flattened (other simulators' recorders);
+        nested members that are not per-step numbers are skipped with a warning."""
+        if "states" not in g:
+            return []
+        item = g["states"]
+        if isinstance(item, h5py.Dataset):
+            problem = stored_fraction_problem(item)
+            if problem:
+                raise SourceFieldError(self.path, demo, "states", problem)
+            if not np.issubdtype(item.dtype, np.number):
+                raise SourceFieldError(self.path, demo, "states", f"expected numbers, got {item.dtype}")
+            return [("states", item)]
+        out = []
+        for rel, ds in flat_datasets(item):
+            name = f"states/{rel}"
+            if not np.issubdtype(ds.dtype, np.number) or ds.ndim == 0:
+                self.warn(f"{self.path}: {demo}: {name}: not a per-step numeric array ({ds.dtype} {ds.shape}); skipped")
+                continue
+            problem = stored_fraction_problem(ds)
+            if problem:
+                raise SourceFieldError(self.path, demo, name, problem)
+            out.append((name, ds))
+        return out
 
     # -- reading -----------------------------------------------------------------------
     def _success(self, demo: str, g: h5py.Group) -> bool | None:
@@ -258,28 +389,28 @@ class RobomimicSource(EpisodeSource):
                 arr = arr.astype(np.float32) if arr.dtype == np.float64 and not key.endswith("state") else arr
                 info[f"obs/{key}"] = StreamInfo(source=f"obs/{key}")
             streams[f"obs/{key}"] = arr
-        n = int(g["actions"].shape[0]) if "actions" in g else int(next(iter(streams.values())).shape[0])
+        n = int(g["actions"].shape[0])
         pad = 1 if final else 0
-        if "actions" in g:
-            a = g["actions"][()].astype(np.float32)
-            if pad:
-                a = np.concatenate([a, np.full((1, a.shape[1]), np.nan, np.float32)])
-            streams["action"] = a
-            info["action"] = StreamInfo(source="actions")
+        a = g["actions"][()].astype(np.float32)
+        if pad:
+            a = np.concatenate([a, np.full((1, a.shape[1]), np.nan, np.float32)])
+        streams["action"] = a
+        info["action"] = StreamInfo(source="actions")
         for src, dst, dtype, fill in (("rewards", "reward", np.float32, np.nan), ("dones", "done", np.bool_, True)):
             if src in g:
                 v = g[src][()].astype(dtype).reshape(n)
                 if pad:
                     v = np.concatenate([v, np.array([fill], dtype=dtype)])
                 streams[dst] = v
-        if "states" in g:
-            s = g["states"][()].astype(np.float64)
-            if s.ndim == 1:
-                s = s[:, None]
+        for name, ds in self._state_datasets(demo, g):
+            s = ds[()].astype(np.float64).reshape(n, -1)
+            if s.shape[1] == 0:
+                continue  # a zero-width member holds nothing
             if pad:
                 s = np.concatenate([s, np.full((1, s.shape[1]), np.nan)])
-            streams["state"] = s
-            info["state"] = StreamInfo(source="states", units="mujoco flattened state")
+            dst = "state" if name == "states" else f"state/{name[len('states/'):]}"
+            streams[dst] = s
+            info[dst] = StreamInfo(source=name, units="mujoco flattened state" if name == "states" else None)
 
         success = self._success(demo, g)
         if opts.optimality == "optimal":
