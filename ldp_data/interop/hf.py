@@ -205,10 +205,21 @@ class HFSource(EpisodeSource):
 
         if not self.path.is_dir():
             raise SourceError(self.uri, "not a folder (expected a datasets.save_to_disk folder)")
+        for f in sorted(self.path.glob("*.arrow")):
+            _check_arrow_file(f)
+        for name in ("state.json", "dataset_info.json"):
+            meta = self.path / name
+            if meta.is_file():
+                try:
+                    json.loads(meta.read_text())
+                except (ValueError, UnicodeDecodeError) as exc:
+                    raise SourceError(str(meta), f"not valid JSON: {exc}") from None
         try:
             ds = datasets.load_from_disk(str(self.path))
         except FileNotFoundError as exc:
             raise SourceError(self.uri, f"not a datasets.save_to_disk folder ({exc})") from None
+        except (OSError, ValueError, KeyError, pa.ArrowException) as exc:
+            raise SourceError(self.uri, f"cannot be loaded with datasets.load_from_disk: {_first_line(exc)}") from None
         if isinstance(ds, datasets.DatasetDict):
             raise SourceError(self.uri, f"is a DatasetDict ({', '.join(ds)}); give the folder of one split")
         if getattr(ds, "_indices", None) is not None:
@@ -361,6 +372,25 @@ class HFSource(EpisodeSource):
 
     def close(self) -> None:
         self._ds = None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _check_arrow_file(path: Path) -> None:
+    """Read one Arrow file of the folder whole (memory-mapped) and check its structure (offsets,
+    lengths, buffers), or raise a one-line :class:`SourceError` naming it."""
+    try:
+        with pa.memory_map(str(path)) as m:
+            table = pa.ipc.open_stream(m).read_all()
+            table.validate(full=True)
+            hf_meta = (table.schema.metadata or {}).get(b"huggingface")
+            if hf_meta is not None:
+                json.loads(hf_meta)  # the features datasets reads back from the schema
+    except (OSError, ValueError, UnicodeDecodeError, pa.ArrowException) as exc:
+        raise SourceError(str(path), f"cannot be read as Arrow (truncated or corrupt?): {_first_line(exc)}") from None
 
 
 def _numeric_feature(f: Any) -> bool:

@@ -514,7 +514,7 @@ class LeRobotSource(EpisodeSource):
                 self.fmap[key] = stream_name(key, ft["dtype"])
         lp = self.root / "meta" / "ldp_episodes.parquet"
         if lp.exists():
-            for r in pq.read_table(lp).to_pylist():
+            for r in _parquet(lp, pq.read_table).to_pylist():
                 self.ldp[int(r["episode_index"])] = r
         self._loaded = True
 
@@ -526,7 +526,7 @@ class LeRobotSource(EpisodeSource):
         cols = ["episode_index", "length", "dataset_from_index", "dataset_to_index", "data/chunk_index",
                 "data/file_index", "tasks"]
         for f in files:
-            t = pq.read_table(f)
+            t = _parquet(f, pq.read_table)
             missing = [c for c in cols if c not in t.column_names]
             if missing:
                 raise SourceFieldError(str(f), "episodes", missing[0], "column missing")
@@ -537,7 +537,7 @@ class LeRobotSource(EpisodeSource):
         if tp.exists():
             import pandas as pd
 
-            df = pd.read_parquet(tp)
+            df = _parquet(tp, pd.read_parquet)
             self.tasks = {int(i): str(t) for t, i in zip(df.index, df["task_index"], strict=True)}
 
     def _load_v2(self) -> None:
@@ -580,10 +580,14 @@ class LeRobotSource(EpisodeSource):
             if not f.exists():
                 raise SourceFieldError(self.uri, f"episode_{int(ep['episode_index']):06d}", "data",
                                        f"file {f.relative_to(self.root)} is missing")
-            names = pq.read_schema(f).names
+            names = _parquet(f, pq.read_schema).names
             for k in self.fmap:
                 if feats[k]["dtype"] != "video" and k not in names:
                     raise SourceFieldError(str(f), "data", k, "feature column missing")
+            for k, ft in feats.items():  # every declared feature, mapped to a stream or not
+                if ft.get("dtype") != "video" and k not in names:
+                    raise SourceFieldError(str(f), "data", k, "declared in meta/info.json features, but the "
+                                           "parquet file has no such column")
             if "episode_index" not in names:
                 raise SourceFieldError(str(f), "data", "episode_index", "column missing")
         total = self.info.get("total_episodes")
@@ -593,7 +597,7 @@ class LeRobotSource(EpisodeSource):
     def _frames(self, ep: dict[str, Any]) -> pa.Table:
         f = self._data_file(ep)
         if self._file_cache is None or self._file_cache[0] != f:
-            self._file_cache = (f, pq.read_table(f))
+            self._file_cache = (f, _parquet(f, pq.read_table))
         table = self._file_cache[1]
         idx = _arrow.to_numpy(table.column("episode_index"), "int64")
         rows = np.flatnonzero(idx == int(ep["episode_index"]))
@@ -732,6 +736,15 @@ class LeRobotSource(EpisodeSource):
 
     def close(self) -> None:
         self._file_cache = None
+
+
+def _parquet(path: Path, read: Any) -> Any:
+    """``read(path)`` (a parquet reader), or a one-line :class:`SourceError` naming the file."""
+    try:
+        return read(path)
+    except (OSError, ValueError, pa.ArrowException) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise SourceError(str(path), f"cannot be read as parquet (truncated or corrupt?): {msg}") from None
 
 
 def _jsonl(path: Path) -> list[dict[str, Any]]:
