@@ -43,7 +43,7 @@ def _describe(paths: list[Path], kind: str, emit: Path | None, json_out: bool, s
     import yaml
 
     from ldp_data.errors import ConfigError
-    from ldp_data.sources.teleop.describe import describe, render_text, starter_mapping
+    from ldp_data.sources.teleop.describe import describe, render_text, starter_comments, starter_mapping
     from ldp_data.sources.teleop.ingest import open_recording
 
     if emit is not None and len(paths) != 1:
@@ -53,8 +53,10 @@ def _describe(paths: list[Path], kind: str, emit: Path | None, json_out: bool, s
         with open_recording(p, kind, salvage=salvage) as rec:
             out.append(describe(rec))
     if emit is not None:
-        emit.write_text("# Starter mapping written by ldp-data --describe: review every entry.\n"
-                        + yaml.safe_dump(starter_mapping(out[0]), sort_keys=False))
+        starter = starter_mapping(out[0])
+        notes = "".join(f"# {line}\n" for line in starter_comments(out[0], starter))
+        emit.write_text("# Starter mapping written by ldp-data --describe: review every entry.\n" + notes
+                        + yaml.safe_dump(starter, sort_keys=False))
     if json_out:
         print_json(out if len(out) > 1 else out[0])
         return

@@ -102,6 +102,7 @@ class TeleopIngest:
         self.bad_data = bad_data or mapping.bad_data
         self.bad_list: list[dict[str, Any]] = []
         self.notes: list[str] = list(recording.notes)
+        self.warnings: list[str] = []  # what the ingest summary prints (the notes stay in the report)
 
     # -- 1. mapping vs file ------------------------------------------------------------------
     def _check_topics(self) -> dict[str, _Stream]:
@@ -259,6 +260,7 @@ class TeleopIngest:
                 if self.m.on_clock_mismatch == "error":
                     raise SourceError(self.uri, msg)
                 self.notes.append(msg + "; using log time")
+                self.warnings.append(msg + "; using log time for it")
                 s.time_used = "log (header on another clock)"
             else:
                 t, s.time_used = hdr, "header"
@@ -385,6 +387,12 @@ class TeleopIngest:
                 self.uri, f"no episode: {int(keep.sum())} of {len(steps)} steps kept ({_fmt_reasons(reasons)})"
                 + (f"; {seg_report['discarded']} segment(s) shorter than min_steps" if seg_report["discarded"] else "")
             )
+        kept = int(sum(int(keep[lo:hi].sum()) for lo, hi in segments))
+        if kept < 0.5 * len(steps):
+            self.warnings.append(
+                f"kept {kept} of {len(steps)} grid steps ({100 * kept / len(steps):.0f}%) in {len(segments)} "
+                f"episode(s) at rate_hz {self.m.rate_hz:g}: a required topic is slower than the grid, or its "
+                "max_age_s is tighter than its message interval (see --describe for each topic's median rate)")
         eps = []
         for i, (lo, hi) in enumerate(segments):
             eps.append(self._build(i, len(segments), streams, sels, steps, keep, lo, hi, t0, file_report, seg_report))
@@ -733,7 +741,10 @@ class TeleopSource(EpisodeSource):
         TeleopIngest(self.rec, self.mapping, **self.kw).check()  # type: ignore[arg-type]
 
     def iter_episodes(self) -> Iterator[Episode]:
-        self.last_episodes = TeleopIngest(self.rec, self.mapping, **self.kw).episodes()  # type: ignore[arg-type]
+        ingest = TeleopIngest(self.rec, self.mapping, **self.kw)  # type: ignore[arg-type]
+        self.last_episodes = ingest.episodes()
+        for w in ingest.warnings:
+            self.warn(f"{self.path}: {w}")
         yield from self.last_episodes
 
     def close(self) -> None:

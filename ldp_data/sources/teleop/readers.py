@@ -138,8 +138,17 @@ def _json_decoder(text: str) -> Callable[[bytes], Any]:
     return decode
 
 
+# the schema encodings that can describe each message encoding (MCAP's well-known values)
+SCHEMA_ENCODINGS = {"cdr": ("ros2msg", "ros2idl", "omgidl"), "ros1": ("ros1msg",), "json": ("jsonschema",)}
+
+
 def make_decoder(uri: str, info: TopicInfo) -> Callable[[bytes], Any]:
     enc = info.encoding
+    fits = SCHEMA_ENCODINGS.get(enc)
+    if fits is not None and info.schema_encoding and info.schema_encoding not in fits:
+        raise SourceError(
+            uri, f"topic {info.topic}: schema encoding {info.schema_encoding!r} cannot describe {enc!r} messages "
+            f"(expected {' or '.join(fits)}); the channel's schema and message encodings disagree")
     try:
         if enc == "json":
             return _json_decoder(info.schema_text)
