@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from ldp_data.errors import ConfigError
+from ldp_data.sim.policy import register_policy_scheme
 
 
 def _short(key: str) -> str:
@@ -122,6 +123,16 @@ def policy_from_run(run_dir: str | Path, device: str = "cpu", plan_dir: str | Pa
     if (run / "dp" / "latest.pt").exists():
         return DPRunPolicy(run, device=device)
     raise ConfigError(f"{run}: not a training run directory (no ldp/latest.pt or dp/latest.pt)")
+
+
+def run_policy(arg: str, spec: Any = None) -> Any:
+    """The ``run:DIR`` policy scheme of ``--policy`` (registered with ldp_data.sim.policy)."""
+    import os
+
+    return policy_from_run(arg, plan_dir=os.environ.get("LDP_DATA_PLAN_DIR") or None)
+
+
+register_policy_scheme("run", run_policy)
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:

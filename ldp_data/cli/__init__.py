@@ -38,7 +38,22 @@ for _name in COMMAND_MODULES:
     importlib.import_module(_name).register(app, ingest_app)
 
 
+def _default_policy_plugins() -> None:
+    """Let ``--policy run:DIR`` find the models package's plugin even where the installed
+    metadata predates its entry point: name it (not import it) in LDP_DATA_POLICY_PLUGINS."""
+    import importlib.util
+    import os
+
+    from ldp_data.sim.policy import PLUGIN_ENV
+
+    if importlib.util.find_spec("ldp_models") is not None:
+        mods = [m for m in os.environ.get(PLUGIN_ENV, "").split(",") if m]
+        if "ldp_models.evaluation" not in mods:
+            os.environ[PLUGIN_ENV] = ",".join([*mods, "ldp_models.evaluation"])
+
+
 def main() -> None:
+    _default_policy_plugins()
     run(app)
 
 

@@ -17,11 +17,19 @@ chunk). Two optional hooks: ``bind(env)`` is called after every env reset with t
 From the command line ``--policy module:Class`` imports ``Class`` and builds it with
 ``Class.from_env(spec)`` when that classmethod exists (given the :class:`EnvSpec`), else
 ``Class()``.
+
+Packages above this one plug in policy *schemes* (``--policy SCHEME:ARG``) without this package
+importing them: :func:`register_policy_scheme` at import time, found through the
+``ldp_data.policies`` entry point group, or a module named in ``LDP_DATA_POLICY_PLUGINS``
+(comma-separated; spawned rollout workers inherit it). ``ldp_models`` registers ``run:DIR``
+(a trained run directory) this way.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
+from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -60,6 +68,46 @@ class RandomPolicy:
 
 
 BUILTIN = ("scripted", "scripted-noisy", "random")
+PLUGIN_ENV = "LDP_DATA_POLICY_PLUGINS"
+ENTRY_POINT_GROUP = "ldp_data.policies"
+PolicyFactory = Callable[[str, Any], Any]  # (the text after 'SCHEME:', the EnvSpec) -> policy
+_SCHEMES: dict[str, PolicyFactory] = {}
+
+
+def register_policy_scheme(scheme: str, factory: PolicyFactory) -> None:
+    """Make ``--policy SCHEME:ARG`` build ``factory(ARG, spec)``. The factory's module is added
+    to ``LDP_DATA_POLICY_PLUGINS`` so rollout worker processes register it too."""
+    _SCHEMES[scheme] = factory
+    mod = getattr(factory, "__module__", None)
+    if mod and mod != "__main__":
+        mods = [m for m in os.environ.get(PLUGIN_ENV, "").split(",") if m]
+        if mod not in mods:
+            os.environ[PLUGIN_ENV] = ",".join([*mods, mod])
+
+
+def policy_scheme(scheme: str) -> PolicyFactory | None:
+    """The factory registered for ``scheme``: already registered, from a module named in
+    ``LDP_DATA_POLICY_PLUGINS``, or from an ``ldp_data.policies`` entry point; else None."""
+    if scheme in _SCHEMES:
+        return _SCHEMES[scheme]
+    for mod in [m.strip() for m in os.environ.get(PLUGIN_ENV, "").split(",") if m.strip()]:
+        try:
+            importlib.import_module(mod)
+        except ImportError:
+            continue  # not installed here: the entry points or the error below say so
+        if scheme in _SCHEMES:
+            return _SCHEMES[scheme]
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name == scheme:
+            try:
+                factory = ep.load()
+            except ImportError as exc:
+                raise ConfigError(f"--policy {scheme}:...: its plugin {ep.value} cannot be imported: {exc}") from None
+            _SCHEMES.setdefault(scheme, factory)
+            return _SCHEMES[scheme]
+    return None
 
 
 def make_policy(name: str, env_name: str, perturbation: Perturbation | None = None, spec: Any = None) -> Any:
@@ -70,19 +118,19 @@ def make_policy(name: str, env_name: str, perturbation: Perturbation | None = No
         return expert_for(env_name, perturbation if perturbation is not None else Perturbation.noisy_default())
     if name == "random":
         return RandomPolicy()
-    if name.startswith("run:"):  # a trained ldp-data run directory (LDP or DP)
-        import os
-
-        from ldp_models.evaluation import policy_from_run
-
-        return policy_from_run(name[4:], plan_dir=os.environ.get("LDP_DATA_PLAN_DIR") or None)
     if ":" not in name:
         raise ConfigError(f"--policy: expected scripted, scripted-noisy, random or module:Class, got '{name}'")
     mod_name, _, cls_name = name.partition(":")
+    factory = policy_scheme(mod_name)
+    if factory is not None:  # a plugged-in scheme, e.g. run:DIR from ldp_models
+        return factory(cls_name, spec)
     try:
         mod = importlib.import_module(mod_name)
     except ImportError as exc:
-        raise ConfigError(f"--policy {name}: cannot import module '{mod_name}': {exc}") from None
+        hint = (" (run:DIR needs the ldp_models package: its 'ldp_data.policies' entry point, or "
+                f"{PLUGIN_ENV}=ldp_models.evaluation)") if mod_name == "run" else ""
+        raise ConfigError(f"--policy {name}: no policy scheme '{mod_name}' is registered and no module "
+                          f"'{mod_name}' can be imported: {exc}{hint}") from None
     cls = getattr(mod, cls_name, None)
     if cls is None:
         raise ConfigError(f"--policy {name}: module '{mod_name}' has no '{cls_name}'")
