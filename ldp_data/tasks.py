@@ -137,6 +137,27 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 
+# other spellings sources use for the known tasks (compared case-insensitively)
+TASK_ALIASES: dict[str, str] = {
+    "pickplacecan": "can", "nutassemblysquare": "square", "bimanual_viperx_transfer_cube": "aloha_cube",
+    "aloha-transfer-cube": "aloha_cube", "transfer_cube": "aloha_cube", "sim_transfer_cube": "aloha_cube",
+    "sim_transfer_cube_scripted": "aloha_cube", "sim_transfer_cube_human": "aloha_cube",
+}
+
+
+def canonical_task(name: str) -> str:
+    """The one name a known task goes by in a store, for any spelling a source uses (``Lift``
+    from robomimic files, ``lift`` from rollouts, ``PickPlaceCan``, ``sim_transfer_cube_scripted``);
+    a name of no known task is returned as given."""
+    key = (name or "").strip().lower()
+    if key in TASKS:
+        return key
+    for spec in TASKS.values():
+        if spec.env_name.lower() == key:
+            return spec.name
+    return TASK_ALIASES.get(key, name)
+
+
 def get_task(name: str) -> TaskSpec:
     """The task called ``name`` (error lists the known ones)."""
     try:

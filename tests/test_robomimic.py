@@ -55,7 +55,9 @@ def test_every_demo_read_back_equal(make_robomimic: MakeFile, store_path: Path, 
             np.testing.assert_array_equal(got["done"][:n], g["dones"][()].astype(bool))
             assert st.episode_attrs(rec.id)["model_file"] == g.attrs["model_file"]
             assert st.episode_attrs(rec.id)["file"]["env_args"]["env_name"] == "Lift"
-            assert rec.task == "Lift" and rec.optimal is True and rec.has_actions
+            # one canonical name per task (rollouts say 'lift' too); the file's spelling is kept
+            assert rec.task == "lift" and st.episode_attrs(rec.id)["source_task"] == "Lift"
+            assert rec.optimal is True and rec.has_actions
 
 
 def test_masks_become_tags_and_quality(make_robomimic: MakeFile, store_path: Path) -> None:

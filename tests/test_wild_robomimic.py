@@ -268,3 +268,21 @@ def test_abandoned_build_directory_is_cleaned_and_store_created(make_robomimic: 
     assert not stale.exists()
     with Store.open(store) as st:
         assert st.n_episodes == 2
+
+
+def test_task_names_are_canonical_with_the_source_spelling_kept(make_robomimic: MakeFile, store_path: Path) -> None:
+    """robomimic files say 'Lift', rollouts 'lift': the store holds one name, queries take either."""
+    from ldp_data.episode import Episode
+
+    ingest(store_path, make_robomimic(n_demos=2))
+    with Store.open(store_path, mode="a") as st, st.operation("test"):
+        st.append_episode(Episode(streams={"action": np.zeros((3, 7), np.float32)}, source_kind="rollout",
+                                  source_uri="x", source_key="0", task="lift"))
+        st.append_episode(Episode(streams={"action": np.ones((3, 7), np.float32)}, source_kind="other",
+                                  source_uri="x", source_key="1", task="Isaac-Stack-Cube-v0"))
+    with Store.open(store_path) as st:
+        recs = st.episodes()
+        assert [r.task for r in recs] == ["lift", "lift", "lift", "Isaac-Stack-Cube-v0"]
+        assert [st.episode_attrs(r.id).get("source_task") for r in recs] == ["Lift", "Lift", None, None]
+        assert len(st.episodes("task=Lift")) == len(st.episodes("task=lift")) == 3
+        assert len(st.episodes("task!=LIFT")) == 1

@@ -158,6 +158,11 @@ def _compare(fld: str, op: str, value: str, clause: str) -> Predicate:
             return lambda r: r.content_hash.startswith(value) != neg
         if fld == "quality" and value.lower() in ("none", "unknown", ""):
             return lambda r: (r.quality is None) != neg
+        if fld == "task":  # any spelling of a known task matches its canonical name (Lift = lift)
+            from ldp_data.tasks import canonical_task
+
+            want = canonical_task(value)
+            return lambda r: fnmatch.fnmatchcase(canonical_task(r.task or ""), want) != neg
         return lambda r: fnmatch.fnmatchcase(getattr(r, attr) or "", value) != neg
     known = sorted(_NUM_FIELDS | _TRI_FIELDS | _BOOL_FIELDS | set(_STR_FIELDS))
     raise QueryError(f"query clause '{clause}': unknown field '{fld}' (known: {', '.join(known)})")

@@ -452,7 +452,7 @@ class Store:
     def append_episode(self, ep: Episode) -> AppendResult:
         """Validate and append one episode atomically; a duplicate (same hash) adds nothing."""
         self._check_writable()
-        ep = ep.without_empty_streams()
+        ep = _with_canonical_task(ep.without_empty_streams())
         ep.validate()
         digest = ep.content_hash()
         dup = self.find_hash(digest)
@@ -702,6 +702,18 @@ class Store:
 
 
 _POOL: Any = None
+
+
+def _with_canonical_task(ep: Episode) -> Episode:
+    """The episode under its task's canonical name; the source's spelling kept in ``source_task``."""
+    from ldp_data.tasks import canonical_task
+
+    name = canonical_task(ep.task)
+    if name == ep.task:
+        return ep
+    import dataclasses
+
+    return dataclasses.replace(ep, task=name, attrs={**ep.attrs, "source_task": ep.task})
 
 
 def _remove_abandoned_builds(p: Path) -> None:
