@@ -214,7 +214,7 @@ def test_env_args_not_json_with_task_is_a_named_warning(make_robomimic: MakeFile
     assert len(d["warnings"]) == 1 and "bad.hdf5: data: env_args: is not a JSON object" in d["warnings"][0]
     with Store.open(store_path) as st:
         assert st.provenance()[-1].summary["warnings"] == d["warnings"]
-        assert {r.task for r in st.episodes()} == {"Lift"}
+        assert {r.task for r in st.episodes()} == {"lift"}  # --task Lift, canonical name
 
 
 def test_mask_naming_a_missing_demo_is_a_named_warning(make_robomimic: MakeFile, store_path: Path) -> None:

@@ -43,7 +43,13 @@ from PIL import Image
 
 from ldp_data.episode import Episode, StreamInfo
 from ldp_data.errors import ConfigError, SourceError, SourceFieldError
-from ldp_data.sources.base import EpisodeSource, open_hdf5, resize_filter_name, resize_images
+from ldp_data.sources.base import (
+    EpisodeSource,
+    open_hdf5,
+    resize_filter_name,
+    resize_images,
+    stored_fraction_problem,
+)
 
 RATE_HZ = 50.0
 JOINT_NAMES = [
@@ -177,6 +183,9 @@ class AlohaSource(EpisodeSource):
         ds = self._f[name]
         if not isinstance(ds, h5py.Dataset):
             raise self._err(name, "is a group, expected a dataset")
+        problem = stored_fraction_problem(ds)  # before any read: a header may declare 10^12 rows
+        if problem:
+            raise self._err(name, problem)
         return ds
 
     def _validate(self) -> None:
@@ -245,6 +254,9 @@ class AlohaSource(EpisodeSource):
                 raise self._err(path, f"images must be uint8, got {ds.dtype}")
             if ds.shape[0] != n:
                 raise self._err(path, f"has {ds.shape[0]} frames but /action has {n} steps")
+            problem = stored_fraction_problem(ds)
+            if problem:
+                raise self._err(path, problem)
             if ds.ndim == 4 and ds.shape[-1] in (1, 3, 4):
                 cams.append(_Camera(c, path, jpeg=False))
             elif ds.ndim == 2:

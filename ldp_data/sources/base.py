@@ -78,6 +78,35 @@ def open_hdf5(path: str, what: str) -> h5py.File:
         raise SourceError(path, f"HDF5 file cannot be opened (truncated or corrupt?): {exc}") from None
 
 
+def stored_fraction_problem(ds: h5py.Dataset) -> str | None:
+    """Why a dataset's declared shape is not backed by data in the file, or None.
+
+    A header can declare any length (say 10^12 rows) without the file holding it; reading it
+    would allocate the declared size. HDF5 allocates storage only when data is written, so a
+    dataset with fewer stored chunks (or bytes) than its shape needs was never written whole.
+    """
+    if ds.size == 0:
+        return None
+    try:
+        if ds.chunks is None:
+            layout = ds.id.get_create_plist().get_layout()
+            if layout == h5py.h5d.COMPACT:
+                return None
+            stored = ds.id.get_storage_size()
+            if stored < ds.nbytes:
+                return f"declares shape {ds.shape} ({ds.nbytes:,} bytes) but the file stores {stored:,} bytes of it"
+            return None
+        need = 1
+        for dim, c in zip(ds.shape, ds.chunks, strict=True):
+            need *= -(-dim // c)
+        have = ds.id.get_num_chunks()
+    except (OSError, RuntimeError, ValueError) as exc:
+        return f"storage cannot be read (truncated or corrupt?): {exc}"
+    if have < need:
+        return f"declares shape {ds.shape} but the file stores only {have:,} of its {need:,} chunks"
+    return None
+
+
 def resize_images(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
     """Resize ``(T, H, W, C)`` uint8 frames to ``size = (H', W')`` with :data:`RESIZE_FILTER`."""
     if size is None or tuple(frames.shape[1:3]) == tuple(size):

@@ -22,7 +22,13 @@ import numpy as np
 
 from ldp_data.episode import Episode, StreamInfo
 from ldp_data.errors import ConfigError, SourceError, SourceFieldError
-from ldp_data.sources.base import EpisodeSource, open_hdf5, resize_filter_name, resize_images
+from ldp_data.sources.base import (
+    EpisodeSource,
+    open_hdf5,
+    resize_filter_name,
+    resize_images,
+    stored_fraction_problem,
+)
 
 Optimality = Literal["optimal", "suboptimal", "unknown", "from-success"]
 QUALITY_KEYS = ("better", "okay", "worse")
@@ -41,35 +47,6 @@ def flat_datasets(g: h5py.Group, prefix: str = "") -> list[tuple[str, h5py.Datas
         elif isinstance(item, h5py.Dataset):
             out.append((rel, item))
     return out
-
-
-def stored_fraction_problem(ds: h5py.Dataset) -> str | None:
-    """Why a dataset's declared shape is not backed by data in the file, or None.
-
-    A header can declare any length (say 10^12 rows) without the file holding it; reading it
-    would allocate the declared size. HDF5 allocates storage only when data is written, so a
-    dataset with fewer stored chunks (or bytes) than its shape needs was never written whole.
-    """
-    if ds.size == 0:
-        return None
-    try:
-        if ds.chunks is None:
-            layout = ds.id.get_create_plist().get_layout()
-            if layout == h5py.h5d.COMPACT:
-                return None
-            stored = ds.id.get_storage_size()
-            if stored < ds.nbytes:
-                return f"declares shape {ds.shape} ({ds.nbytes:,} bytes) but the file stores {stored:,} bytes of it"
-            return None
-        need = 1
-        for dim, c in zip(ds.shape, ds.chunks, strict=True):
-            need *= -(-dim // c)
-        have = ds.id.get_num_chunks()
-    except (OSError, RuntimeError, ValueError) as exc:
-        return f"storage cannot be read (truncated or corrupt?): {exc}"
-    if have < need:
-        return f"declares shape {ds.shape} but the file stores only {have:,} of its {need:,} chunks"
-    return None
 
 
 @dataclass
