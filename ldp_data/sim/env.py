@@ -201,7 +201,10 @@ def env_spec_from_robomimic(
         raise SimError(f"{file}: data.attrs['env_args']: has no env_name")
     if env_args.get("type", 1) != 1:
         raise SimError(f"{file}: data.attrs['env_args']: type {env_args.get('type')} is not robosuite (1)")
-    name = resolve_env_name(str(env_args["env_name"]))
+    try:
+        name = resolve_env_name(str(env_args["env_name"]))
+    except SimError as exc:
+        raise SimError(f"{file}: data.attrs['env_args']: env_name: {exc}") from None
     kwargs = dict(env_args.get("env_kwargs") or {})
     return EnvSpec(name, kwargs, list(cameras), _size(image_size))
 

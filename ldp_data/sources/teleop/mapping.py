@@ -266,7 +266,8 @@ def parse_mapping(raw: object, where: str = "mapping") -> TeleopMapping:
     try:
         return TeleopMapping.model_validate(raw)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        loc = ".".join(str(x) for x in err["loc"]) or "(top)"
-        more = f" (+{len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
-        raise ConfigError(f"{where}: {loc}: {err['msg']}{more}") from None
+        # a misspelled key shows up as an unknown one plus a missing one: name the unknown first
+        errs = sorted(exc.errors(), key=lambda e: e["type"] != "extra_forbidden")
+        parts = [f"{'.'.join(str(x) for x in e['loc']) or '(top)'}: {e['msg']}" for e in errs[:2]]
+        more = f" (+{len(errs) - 2} more)" if len(errs) > 2 else ""
+        raise ConfigError(f"{where}: {'; '.join(parts)}{more}") from None
