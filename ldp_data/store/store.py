@@ -236,12 +236,24 @@ class Store:
 
     def __exit__(self, exc_type: object, *exc: object) -> None:
         failed_new = exc_type is not None and self._created is not None and self.writable \
-            and self.info.commit.n_episodes == 0
-        self.close()
-        if failed_new and self._local_root is not None:
-            shutil.rmtree(self._local_root, ignore_errors=True)
+            and self.info.commit.n_episodes == 0 and self._local_root is not None
+        if not failed_new:
+            self.close()
+            return
+        # a first ingest that failed: take the store away while still holding its lock
+        root = self._local_root
+        assert root is not None
+        gone = root.parent / f"{_BUILD_PREFIX.format(name=root.name)}{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        try:
+            os.rename(root, gone)
+            shutil.rmtree(gone, ignore_errors=True)
             if self._created == "dir":
-                self._local_root.mkdir(exist_ok=True)
+                root.mkdir(exist_ok=True)
+        finally:
+            self.writable = False
+            if self._lock is not None:
+                self._lock.release()
+                self._lock = None
 
     def _data_array(self, name: str) -> zarr.Array:
         arr = self._arrays.get(name)
