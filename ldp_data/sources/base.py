@@ -88,9 +88,11 @@ def stored_fraction_problem(ds: h5py.Dataset) -> str | None:
     if ds.size == 0:
         return None
     try:
+        plist = ds.id.get_create_plist()
+        if ds.is_virtual or plist.get_external_count() > 0:
+            return None  # the data lives in other files: nothing here to count
         if ds.chunks is None:
-            layout = ds.id.get_create_plist().get_layout()
-            if layout == h5py.h5d.COMPACT:
+            if plist.get_layout() == h5py.h5d.COMPACT:
                 return None
             stored = ds.id.get_storage_size()
             if stored < ds.nbytes:
