@@ -47,7 +47,7 @@ def test_ingest_label_split_inspect_round(make_robomimic: MakeFile, store_path: 
                     check=True)
     assert json.loads(again.stdout) | {"duplicate_of": None} == {
         "files": 1, "episodes_seen": 8, "added": 0, "duplicates": 8, "steps_added": 0, "added_ids": [],
-        "duplicate_of": None}
+        "duplicate_of": None, "warnings": []}
 
     dry = run_cli("label", str(store_path), "--where", "optimal=true and not tag:better", "--strip-actions",
                   "--dry-run", "--json", check=True)
