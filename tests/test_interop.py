@@ -174,7 +174,7 @@ def test_lerobot_export_matches_v30_fields(tmp_path: Path) -> None:
         assert k in f
 
     tasks = pd.read_parquet(root / "meta/tasks.parquet")
-    assert sorted(tasks.index) == ["Can", "Lift"] and sorted(tasks["task_index"]) == [0, 1]
+    assert sorted(tasks.index) == ["can", "lift"] and sorted(tasks["task_index"]) == [0, 1]  # canonical names
 
     eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     assert [e["episode_index"] for e in eps] == [0, 1, 2, 3]
