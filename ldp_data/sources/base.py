@@ -51,6 +51,17 @@ class EpisodeSource(ABC):
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release file handles; safe to call twice."""
 
+    def warn(self, message: str) -> None:
+        """Record a problem the ingest goes on past (printed by the CLI, kept in the provenance
+        record). ``message`` names the file and field, like an error line."""
+        ws = self.__dict__.setdefault("_warnings", [])
+        if message not in ws:
+            ws.append(message)
+
+    @property
+    def warnings(self) -> list[str]:
+        return list(self.__dict__.get("_warnings", []))
+
 
 def open_hdf5(path: str, what: str) -> h5py.File:
     """Open ``path`` read-only as HDF5, or raise a one-line :class:`SourceError` saying why not."""
@@ -65,6 +76,37 @@ def open_hdf5(path: str, what: str) -> h5py.File:
         return h5py.File(path, "r")
     except OSError as exc:
         raise SourceError(path, f"HDF5 file cannot be opened (truncated or corrupt?): {exc}") from None
+
+
+def stored_fraction_problem(ds: h5py.Dataset) -> str | None:
+    """Why a dataset's declared shape is not backed by data in the file, or None.
+
+    A header can declare any length (say 10^12 rows) without the file holding it; reading it
+    would allocate the declared size. HDF5 allocates storage only when data is written, so a
+    dataset with fewer stored chunks (or bytes) than its shape needs was never written whole.
+    """
+    if ds.size == 0:
+        return None
+    try:
+        plist = ds.id.get_create_plist()
+        if ds.is_virtual or plist.get_external_count() > 0:
+            return None  # the data lives in other files: nothing here to count
+        if ds.chunks is None:
+            if plist.get_layout() == h5py.h5d.COMPACT:
+                return None
+            stored = ds.id.get_storage_size()
+            if stored < ds.nbytes:
+                return f"declares shape {ds.shape} ({ds.nbytes:,} bytes) but the file stores {stored:,} bytes of it"
+            return None
+        need = 1
+        for dim, c in zip(ds.shape, ds.chunks, strict=True):
+            need *= -(-dim // c)
+        have = ds.id.get_num_chunks()
+    except (OSError, RuntimeError, ValueError) as exc:
+        return f"storage cannot be read (truncated or corrupt?): {exc}"
+    if have < need:
+        return f"declares shape {ds.shape} but the file stores only {have:,} of its {need:,} chunks"
+    return None
 
 
 def resize_images(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
@@ -113,6 +155,11 @@ class IngestSummary:
     added: list[int] = field(default_factory=list)
     duplicates: list[dict[str, Any]] = field(default_factory=list)
     steps_added: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+    def warn(self, message: str) -> None:
+        if message not in self.warnings:
+            self.warnings.append(message)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -123,6 +170,7 @@ class IngestSummary:
             "steps_added": self.steps_added,
             "added_ids": self.added,
             "duplicate_of": self.duplicates,
+            "warnings": list(self.warnings),
         }
 
 
@@ -149,6 +197,8 @@ def ingest_sources(
             with make() as src:
                 src.validate()
                 total += len(src.episode_keys())
+                for w in src.warnings:
+                    summary.warn(w)
         if on_total:
             on_total(total)
         before = store.snapshot()
@@ -171,6 +221,8 @@ def ingest_sources(
                                 summary.steps_added += ep.length
                             if on_episode:
                                 on_episode(ep)
+                        for w in src.warnings:
+                            summary.warn(w)
             except BaseException:
                 store.rollback(before)
                 raise
