@@ -304,14 +304,14 @@ _ENV_POOL: dict[str, list[Any]] = {}
 
 def _env_pool(env_name: str, cameras: list[str], image_size: int, n: int) -> tuple[Any, list[Any]]:
     """``n`` live envs of one spec, built once per process and reused (building costs seconds)."""
-    from ldp_data.sim.env import SimEnv, env_spec
+    from ldp_data.sim.env import build_env, env_spec
     from ldp_data.sim.rollout import MODEL_SEED
 
     spec = env_spec(env_name, cameras, image_size)
-    key = f"{spec.env_name}|{','.join(cameras)}|{image_size}"
+    key = f"{spec.env_name}|{env_name.partition(':')[2]}|{','.join(cameras)}|{image_size}"  # ':' = ALOHA options
     pool = _ENV_POOL.setdefault(key, [])
     while len(pool) < n:
-        pool.append(SimEnv(spec, seed=MODEL_SEED))
+        pool.append(build_env(spec, seed=MODEL_SEED))  # robosuite's SimEnv, or the ALOHA env by name
     return spec, pool[:n]
 
 

@@ -109,7 +109,14 @@ def known_env_names() -> list[str]:
 
 
 def resolve_env_name(name: str) -> str:
-    """Map an alias (``lift``, ``can``, ``square``) or a robosuite name to the robosuite name."""
+    """Map an alias (``lift``, ``can``, ``square``) or a robosuite name to the robosuite name;
+    the ALOHA transfer-cube env (``aloha-transfer-cube[:options]``) to its own name."""
+    from ldp_data.sim.aloha.env import ENV_NAME as ALOHA_ENV
+    from ldp_data.sim.aloha.env import is_aloha_env, parse_env_name
+
+    if is_aloha_env(name):
+        parse_env_name(name)  # an unknown option fails here
+        return ALOHA_ENV
     alias = ENV_ALIASES.get(name.lower())
     if alias:
         return alias
@@ -120,8 +127,8 @@ def resolve_env_name(name: str) -> str:
     if name.lower() in lowered:
         return lowered[name.lower()]
     raise SimError(
-        f"unknown env '{name}': use Lift, PickPlaceCan, NutAssemblySquare (or lift/can/square)"
-        f" or another robosuite env ({len(names)} known)"
+        f"unknown env '{name}': use Lift, PickPlaceCan, NutAssemblySquare (or lift/can/square),"
+        f" aloha-transfer-cube, or another robosuite env ({len(names)} known)"
     )
 
 
@@ -173,6 +180,12 @@ def env_spec(
     image_size: int | tuple[int, int] = 64,
     env_kwargs: dict[str, Any] | None = None,
 ) -> EnvSpec:
+    """The spec of a robosuite env, or of the ALOHA transfer-cube env when ``env_name`` names it
+    (an :class:`~ldp_data.sim.aloha.env.AlohaEnvSpec`, same fields)."""
+    from ldp_data.sim.aloha.env import aloha_env_spec, is_aloha_env
+
+    if is_aloha_env(env_name):
+        return aloha_env_spec(env_name, cameras, image_size, env_kwargs)  # type: ignore[return-value]
     name = resolve_env_name(env_name)
     kwargs = default_env_kwargs(name)
     kwargs.update(env_kwargs or {})
@@ -398,4 +411,9 @@ def camera_names(env_name: str) -> list[str]:
 
 
 def build_env(spec: EnvSpec, seed: int | None = None) -> SimEnv:
+    """A live env for ``spec``: robosuite's :class:`SimEnv`, or the ALOHA transfer-cube env."""
+    from ldp_data.sim.aloha.env import AlohaEnv, AlohaEnvSpec
+
+    if isinstance(spec, AlohaEnvSpec):
+        return AlohaEnv(spec, seed=seed)  # type: ignore[return-value]
     return SimEnv(spec, seed=seed)

@@ -30,7 +30,7 @@ import numpy as np
 
 from ldp_data.episode import Episode, StreamInfo
 from ldp_data.errors import ConfigError, SimError
-from ldp_data.sim.env import DEFAULT_LOW_DIM_KEYS, EnvSpec, SimEnv, env_spec
+from ldp_data.sim.env import DEFAULT_LOW_DIM_KEYS, EnvSpec, SimEnv, build_env, env_spec
 from ldp_data.sim.experts import Perturbation
 from ldp_data.sim.policy import check_chunk, make_policy
 from ldp_data.sim.replay import _render_attrs, _versions, check_frames, task_name
@@ -103,7 +103,7 @@ def _setup(opts: RolloutOptions) -> tuple[SimEnv, Any, EnvSpec]:
         if "env" in _WORKER:
             _WORKER["env"].close()
         spec = env_spec(opts.env, opts.cameras, opts.image_size)
-        env = SimEnv(spec, seed=MODEL_SEED)
+        env = build_env(spec, seed=MODEL_SEED)
         policy = make_policy(opts.policy, spec.env_name, opts.perturbation, spec)
         _WORKER.update(key=key, env=env, policy=policy, spec=spec)
     return _WORKER["env"], _WORKER["policy"], _WORKER["spec"]
@@ -167,7 +167,13 @@ def _episode(opts: RolloutOptions, spec: EnvSpec, index: int, seed: int, rows: l
     n = len(actions)
     where = f"rollout {spec.env_name} seed {seed}"
     streams: dict[str, np.ndarray] = {}
-    for key in opts.obs_keys:
+    # A non-robosuite env (the ALOHA transfer-cube env) says how its episodes are labelled: its
+    # own low-dim keys (unless the caller chose some), rate, action names and units, task.
+    obs_keys = opts.obs_keys
+    if obs_keys == DEFAULT_LOW_DIM_KEYS and hasattr(env, "default_obs_keys"):
+        obs_keys = env.default_obs_keys
+    rate = float(getattr(env, "rate_hz", 20.0))
+    for key in obs_keys:
         if key not in rows[0]:
             lowdim = sorted(k for k, v in rows[0].items() if not k.endswith("_image"))
             raise SimError(f"{where}: obs/{key}: the {spec.env_name} env has no such observation"
@@ -186,10 +192,11 @@ def _episode(opts: RolloutOptions, spec: EnvSpec, index: int, seed: int, rows: l
     done[:n] = succ[1:]
     done[n - 1] = True
     streams.update(action=a, reward=reward, done=done, success=succ, state=np.stack(states))
-    info = {f"obs/{cam}_image": StreamInfo(source=f"render:{cam}", rate_hz=20.0, extra={"upright": True})
+    info = {f"obs/{cam}_image": StreamInfo(source=f"render:{cam}", rate_hz=rate, extra={"upright": True})
             for cam in spec.cameras}
-    info["action"] = StreamInfo(source="policy", units="normalized",
-                                names=ACTION_NAMES if env.action_dim == 7 else None, rate_hz=20.0)
+    names = getattr(env, "action_names", None) or (ACTION_NAMES if env.action_dim == 7 else None)
+    info["action"] = StreamInfo(source="policy", units=getattr(env, "action_units", "normalized"),
+                                names=names, rate_hz=rate)
     info["state"] = StreamInfo(source="sim", units="mujoco flattened state")
     succeeded = bool(succ.any())
     attrs = {
@@ -201,14 +208,14 @@ def _episode(opts: RolloutOptions, spec: EnvSpec, index: int, seed: int, rows: l
         "horizon": opts.horizon,
         "stop_on_success": opts.stop_on_success,
         "render": _render_attrs_for(spec),
-        "versions": _versions(),
+        "versions": env.versions() if hasattr(env, "versions") else _versions(),
     }
     return Episode(
         streams=streams,
         source_kind=SOURCE_KIND,
         source_uri=f"rollout://{spec.env_name}/{opts.policy}",
         source_key=f"seed_{seed}",
-        task=task_name(spec.env_name),
+        task=getattr(env, "task", None) or task_name(spec.env_name),
         optimal=succeeded if (opts.success_optimal or not succeeded) else None,
         success=succeeded,
         tags=sorted({"rollout", f"policy:{_policy_label(opts.policy)}", *opts.tags}),

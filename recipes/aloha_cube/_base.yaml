@@ -29,6 +29,9 @@ train:
   checkpoint_every: 100000
 eval:
   env: aloha-transfer-cube
+  # env seed s = the cube pose of generator episode s (generator --seed 0); start far past any
+  # generated range so no training episode's cube pose is evaluated
+  seed: 100000
   episodes: 50
   horizon: 400
   sampler: ddim

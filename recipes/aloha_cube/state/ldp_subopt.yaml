@@ -1,0 +1,8 @@
+# State-space preset of aloha_cube/ldp_subopt: same data routing, low-dim observations, CPU-sized (recipes/state.yaml).
+# The generator records no cube pose stream, so the state is the 14-d joint position alone (obs/qpos):
+# the policy does not observe where the cube is (docs/aloha.md, "Closed-loop evaluation").
+extends: [../ldp_subopt.yaml, ../../state.yaml]
+name: aloha_cube-ldp-subopt-state
+store: ../../stores/aloha_cube_state.zarr
+data:
+  proprio_keys: [obs/qpos]
