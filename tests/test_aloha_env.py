@@ -138,10 +138,10 @@ def test_rollout_records_aloha_episodes_in_store_conventions(tmp_path: Path) -> 
 
 @pytest.mark.slow
 def test_tiny_state_run_evaluates_in_the_aloha_env(tmp_path: Path) -> None:
-    """Generate 3 short scripted episodes, train the state DP recipe for a few steps, evaluate it
+    """Generate 3 short scripted episodes (labelled optimal), train the state DP recipe for a few steps, evaluate it
     for 2 short episodes with `ldp-data eval --parallel 2` (the batched lockstep path) and the
     per-episode path."""
-    from ldp_data.curation import split_paper
+    from ldp_data.curation import LabelChange, label, split_paper
     from ldp_data.recipes import Recipe
     from ldp_data.sim.aloha import run_generation
     from ldp_models.training.pipeline import train
@@ -149,6 +149,7 @@ def test_tiny_state_run_evaluates_in_the_aloha_env(tmp_path: Path) -> None:
     store = tmp_path / "aloha.zarr"
     with Store.open_or_create(store, command="test") as st:
         run_generation(GeneratorConfig(episodes=3, seed=0, cameras=[], horizon=40), store=st)
+        label(st, None, LabelChange(optimal=True))  # 40 steps end before the handover: call them demos
         split_paper(st, "paper", expert=2, val=1, pick="first")
     r = Recipe.load(ROOT / "recipes" / "aloha_cube" / "state" / "dp.yaml",
                     {"store": str(store), "train.steps": 10, "train.batch_size": 8, "train.warmup_steps": 2,

@@ -14,7 +14,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
     @app.command("eval")
     def eval_cmd(
         run: Annotated[Path, typer.Argument(help="Run directory written by 'ldp-data train' (or its ldp/latest.pt).")],
-        env: Annotated[str | None, typer.Option("--env", help="Environment (default: the recipe's eval.env).")] = None,
+        env: Annotated[str | None, typer.Option("--env", help="Environment: a robosuite env or aloha-transfer-cube (default: the recipe's eval.env).")] = None,
         episodes: Annotated[int | None, typer.Option("--episodes", "-n", help="Episodes (default: the recipe's).")] = None,
         horizon: Annotated[int | None, typer.Option("--horizon", help="Steps per episode (default: the recipe's).")] = None,
         seed: Annotated[int | None, typer.Option("--seed", help="First seed (episode i uses seed + i).")] = None,
@@ -34,6 +34,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         Examples:
           ldp-data eval runs/lift-ldp-tiny --env Lift --episodes 20 --store lift.zarr --keep failures
           ldp-data eval runs/lift-afs-state --episodes 50 --seed 100000 --parallel 25 --sampler ddpm
+          ldp-data eval runs/aloha-dp-state --env aloha-transfer-cube --episodes 10 --parallel 10
         """
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
