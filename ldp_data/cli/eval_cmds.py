@@ -27,6 +27,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         sampler: Annotated[str | None, typer.Option("--sampler", help="ddpm | ddim (default: the recipe's eval.sampler; implies the batched path).")] = None,
         ddim_steps: Annotated[int | None, typer.Option("--ddim-steps", help="DDIM steps (default: the recipe's).")] = None,
         eta: Annotated[float | None, typer.Option("--eta", help="DDIM noise 0..1 (default: the recipe's eval.ddim_eta).")] = None,
+        threads: Annotated[int | None, typer.Option("--threads", help="torch CPU threads (1 is fastest on a loaded machine).")] = None,
         json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     ) -> None:
         """Evaluate a trained policy in simulation: success rate with a 95% CI, steps to success.
@@ -44,6 +45,10 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
 
         if keep not in ("failures", "successes", "all"):
             raise ConfigError(f"--keep: expected failures, successes or all, got '{keep}'")
+        if threads:
+            import torch
+
+            torch.set_num_threads(threads)
         st = Store.open_or_create(store, command="eval") if store else None
         try:
             with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
