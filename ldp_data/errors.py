@@ -15,6 +15,11 @@ Each class also subclasses the builtin a caller would naturally catch::
      ├── ConfigError (ValueError)           a recipe / mapping / option is invalid
      ├── SimError (RuntimeError)            simulator set-up or replay failed
      └── MissingDependencyError (ImportError) an optional package is not installed
+
+Warnings (the CLI prints them as one ``Name: message`` line too)::
+
+    LdpWarning (UserWarning)
+     └── StoreFormatWarning                 a store of an older format version, opened read-only
 """
 
 from __future__ import annotations
@@ -91,3 +96,11 @@ def require(module: str, extra: str) -> object:
         raise MissingDependencyError(
             f"'{module}' is required for this command: pip install 'ldp-data[{extra}]'"
         ) from None
+
+
+class LdpWarning(UserWarning):
+    """Base class of every deliberate ldp-data warning."""
+
+
+class StoreFormatWarning(LdpWarning):
+    """A store of an older format version: it opens read-only until ``ldp-data migrate``."""

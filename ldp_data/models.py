@@ -6,6 +6,8 @@
 * :class:`StreamSpec` — one per concatenated stream under ``data/``.
 * :class:`EpisodeRecord` — one row of the episode table (``meta/episodes/*`` columns).
 * :class:`ProvenanceRecord` — one entry of ``meta/provenance``.
+* :class:`TextColumnAttrs` — the attribute of every text group (a text or JSON column of the
+  episode table, ``meta/provenance``): UTF-8 bytes plus int64 offsets, core zarr v3 types only.
 """
 
 from __future__ import annotations
@@ -14,8 +16,11 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-SCHEMA_VERSION = 1
-"""The store format version this code writes and reads."""
+SCHEMA_VERSION = 2
+"""The store format version this code writes (and reads; version 1 it reads only)."""
+
+READABLE_VERSIONS = (1, 2)
+"""Versions this code opens: 1 (text in zarr-python's ``string`` type) read-only until migrated."""
 
 
 class StreamSpec(BaseModel):
@@ -56,7 +61,11 @@ class StoreInfo(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     format: Literal["ldp-data-store"] = "ldp-data-store"
-    schema_version: int = SCHEMA_VERSION
+    schema_version: int = Field(
+        default=SCHEMA_VERSION,
+        description="store format version; 2 keeps every array in core zarr v3 data types (text as "
+        "UTF-8 bytes + int64 offsets, see TextColumnAttrs); 1 used zarr-python's 'string' type",
+    )
     created: str
     tool_version: str
     streams: dict[str, StreamSpec] = Field(default_factory=dict)
@@ -112,3 +121,20 @@ class ProvenanceRecord(BaseModel):
     finished: str | None = None
     status: Literal["running", "ok", "failed"] = "running"
     summary: dict[str, Any] = Field(default_factory=dict)
+
+
+class TextColumnAttrs(BaseModel):
+    """Attribute ``ldp_data_text`` of a text group: a column of variable-length UTF-8 strings kept
+    in two core-type arrays, ``bytes`` (uint8, the encoded values back to back) and ``offsets``
+    (int64, shape ``(rows, 2)``): value ``i`` is ``bytes[offsets[i, 0]:offsets[i, 1]]`` decoded as
+    UTF-8. Bytes no row points at are not data (an edited value is written anew at the end)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    encoding: Literal["utf-8"] = "utf-8"
+    layout: Literal["bytes+offsets"] = Field(
+        default="bytes+offsets", description="value i = bytes[offsets[i, 0] : offsets[i, 1]]"
+    )
+    values: Literal["text", "json"] = Field(
+        default="text", description="json: every non-empty value is one JSON document ('' = none)"
+    )

@@ -4,19 +4,32 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from typing import Any
 
 import typer
 from rich.console import Console
 
-from ldp_data.errors import LdpError
+from ldp_data.errors import LdpError, LdpWarning
 
 console = Console(stderr=True)
 out = Console()
 
 
+def _show_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: Any = None, line: str | None = None) -> None:
+    if issubclass(category, LdpWarning):
+        print(f"{category.__name__}: {message}", file=sys.stderr)  # one line, no source location
+    else:
+        _default_showwarning(message, category, filename, lineno, file, line)
+
+
+_default_showwarning = warnings.showwarning
+
+
 def run(app: typer.Typer) -> None:
-    """Run the Typer app, printing ``ErrorName: message`` for deliberate errors."""
+    """Run the Typer app, printing ``ErrorName: message`` for deliberate errors and warnings."""
+    warnings.showwarning = _show_warning
     try:
         app(standalone_mode=False)
     except LdpError as exc:

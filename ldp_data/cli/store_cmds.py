@@ -1,4 +1,4 @@
-"""Store commands: ``ingest robomimic``, ``label``, ``split``, ``inspect``, ``log``, ``quickstart``."""
+"""Store commands: ``ingest robomimic``, ``label``, ``split``, ``inspect``, ``log``, ``migrate``, ``quickstart``."""
 
 from __future__ import annotations
 
@@ -283,6 +283,33 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             return
         for r in records:
             console.print(f"#{r.index} {r.started} {r.status:6} {r.command}  {r.summary}")
+
+    @app.command("migrate")
+    def migrate_cmd(
+        store: Annotated[Path, typer.Argument(help="Store directory (local).")],
+        json_out: JsonOpt = False,
+    ) -> None:
+        """Upgrade a store to the current format version, in place and crash-safe.
+
+        Version 1 kept text columns in zarr-python's own 'string' type, which other zarr v3
+        readers (tensorstore, Rust, JavaScript) cannot open; version 2 keeps every array in core
+        types. Killed at any moment, the store still opens (old or new version); run it again
+        to finish. A store already current is left as it is.
+
+        Example: ldp-data migrate lift.zarr
+        """
+        from ldp_data.store.migrate import migrate
+
+        with console.status(f"migrating {store}"):
+            res = migrate(store)
+        if json_out:
+            print_json(res.as_dict())
+        elif res.migrated:
+            console.print(f"{res.path}: format version {res.from_version} -> {res.to_version}: {res.n_episodes} "
+                          f"episodes, {res.text_columns} text arrays rewritten, {res.provenance_records} provenance "
+                          f"records, in {res.seconds:.1f} s")
+        else:
+            console.print(f"{res.path}: already format version {res.to_version}; nothing to do")
 
     @app.command("quickstart")
     def quickstart(

@@ -1,8 +1,12 @@
-"""The episode table: one zarr array per column under ``meta/episodes/``.
+"""The episode table: one zarr node per column under ``meta/episodes/``.
+
+Numeric columns are 1-D arrays; text and JSON columns are text groups (UTF-8 ``bytes`` +
+``offsets``, see ``_text.py``) — every array in a core zarr v3 data type. Store format version 1
+kept text in zarr-python's ``string`` type; such a table is read (not written) here.
 
 Rows past the committed episode count are invisible (an interrupted append may leave them);
 the next writer overwrites them. Columns are loaded whole on open — one row per episode is
-small even for 10^5 episodes.
+small even for 10^5 episodes — with every array read at once.
 """
 
 from __future__ import annotations
@@ -14,13 +18,10 @@ import numpy as np
 import zarr
 
 from ldp_data.models import EpisodeRecord
+from ldp_data.store._text import TextColumn, create_text_column, read_concurrently
 
 ROW_CHUNK = 1024
-BIG_COLUMNS = {"attrs": 16, "report": 16}  # large JSON values: small chunks keep appends O(1)
-
-
-def chunk_rows(name: str) -> int:
-    return BIG_COLUMNS.get(name, ROW_CHUNK)
+BIG_COLUMNS = {"attrs", "report"}  # large JSON values: written with each append, never pending
 
 # column -> (numpy dtype or "str", fill)
 COLUMNS: dict[str, tuple[Any, Any]] = {
@@ -45,6 +46,7 @@ COLUMNS: dict[str, tuple[Any, Any]] = {
     "report": ("str", ""),  # JSON object or "" (e.g. a sync report)
 }
 JSON_COLUMNS = {"tags", "splits", "streams", "attrs", "report"}
+TEXT_COLUMNS = [name for name, (dtype, _) in COLUMNS.items() if dtype == "str"]
 
 
 def _tri_in(v: bool | None) -> int:
@@ -58,7 +60,7 @@ def _tri_out(v: int) -> bool | None:
 def create_columns(group: zarr.Group) -> None:
     for name, (dtype, fill) in COLUMNS.items():
         if dtype == "str":
-            group.create_array(name, shape=(0,), dtype=str, chunks=(chunk_rows(name),), fill_value="")
+            create_text_column(group, name, "json" if name in JSON_COLUMNS else "text")
         else:
             group.create_array(name, shape=(0,), dtype=dtype, chunks=(ROW_CHUNK,), fill_value=fill)
 
@@ -66,19 +68,36 @@ def create_columns(group: zarr.Group) -> None:
 class Table:
     """In-memory copy of the committed columns plus write-through helpers."""
 
-    def __init__(self, group: zarr.Group, n: int, pending: list[dict[str, Any]] | None = None) -> None:
+    def __init__(self, group: zarr.Group, n: int, pending: list[dict[str, Any]] | None = None,
+                 *, version: int = 2) -> None:
         """Load rows ``[0, n)``: the first ``n - len(pending)`` from the column arrays, the rest
-        (small columns only; big ones are always in the arrays) from the commit record."""
+        (small columns only; big ones are always in the arrays) from the commit record.
+        ``version`` 1 reads text columns of zarr-python's ``string`` type (nothing is written)."""
         self.group = group
+        self.version = version
         pending = pending or []
         flushed = n - len(pending)
         self.n = n
+        self.text: dict[str, TextColumn] = {}
+        upto = {name: n if name in BIG_COLUMNS else flushed for name in COLUMNS}
+        plain = [name for name, (dtype, _) in COLUMNS.items() if dtype != "str" or version == 1]
+        if version != 1:
+            self.text = {name: TextColumn(group, name) for name in TEXT_COLUMNS}
+        wanted = [name for name in plain if upto[name]]
+        loaded = dict(zip(wanted, read_concurrently([(group[name], slice(0, upto[name])) for name in wanted]),
+                          strict=True))
+        if self.text:
+            tcols = [name for name in TEXT_COLUMNS if upto[name]]
+            offs = read_concurrently([self.text[name].offsets_read(upto[name]) for name in tcols])
+            reads = {name: self.text[name].set_offsets(o) for name, o in zip(tcols, offs, strict=True)}
+            heaps = [name for name in tcols if reads[name] is not None]
+            bufs = dict(zip(heaps, read_concurrently([reads[name] for name in heaps]), strict=True))  # type: ignore[misc]
+            for name in tcols:
+                loaded[name] = np.asarray(self.text[name].values(bufs.get(name)), dtype=object)
         self.cols: dict[str, np.ndarray] = {}
         for name in COLUMNS:
-            arr = group[name]
-            upto = n if name in BIG_COLUMNS else flushed
             dtype = object if COLUMNS[name][0] == "str" else COLUMNS[name][0]
-            data = np.asarray(arr[:upto], dtype=dtype) if upto else np.zeros((0,), dtype=dtype)
+            data = np.asarray(loaded[name], dtype=dtype) if upto[name] else np.zeros((0,), dtype=dtype)
             if name not in BIG_COLUMNS and pending:
                 data = np.concatenate([data, np.asarray([row[name] for row in pending], dtype=dtype)])
             self.cols[name] = data
@@ -141,27 +160,37 @@ class Table:
             out[name] = v.item() if isinstance(v, np.generic) else v
         return out
 
-    def big_writes(self, i: int, row: dict[str, Any]) -> list[tuple[zarr.Array, int, Any]]:
-        """Writes of row ``i``'s big columns, issued with the episode's data."""
+    def _check_writable(self) -> None:
+        if self.version != 2:
+            raise AssertionError("a version-1 table is read-only")  # Store refuses to open it for writing
+
+    def big_writes(self, i: int, row: dict[str, Any]) -> list[tuple[zarr.Array, Any, Any]]:
+        """Writes of row ``i``'s big columns (past the commit point), issued with the episode's data."""
+        self._check_writable()
         writes = []
         for name in BIG_COLUMNS:
-            arr = self._array(name)
-            if arr.shape[0] < i + 1:
-                arr.resize((_capacity(i + 1),))
-            writes.append((arr, i, np.asarray(_encode(name, row.get(name, COLUMNS[name][1])), dtype=str)))
+            byte_writes, offset_writes = self.text[name].put(
+                np.array([i]), [_encode(name, row.get(name, COLUMNS[name][1]))])
+            writes += byte_writes + offset_writes
         return writes
 
-    def flush_writes(self, lo: int, hi: int) -> list[tuple[zarr.Array, slice, Any]]:
-        """Writes that put in-memory rows ``[lo, hi)`` of the small columns into the arrays."""
-        writes = []
+    def flush_writes(self, lo: int, hi: int) -> list[tuple[zarr.Array, Any, Any]]:
+        """Writes that put in-memory rows ``[lo, hi)`` of the small columns into the arrays (past
+        ``table_rows``, so all of them may be issued at once)."""
+        self._check_writable()
+        writes: list[tuple[zarr.Array, Any, Any]] = []
         for name, (dtype, _) in COLUMNS.items():
             if name in BIG_COLUMNS or hi <= lo:
+                continue
+            vals = self.cols[name][lo:hi]
+            if dtype == "str":
+                byte_writes, offset_writes = self.text[name].put(np.arange(lo, hi), [str(v) for v in vals])
+                writes += byte_writes + offset_writes
                 continue
             arr = self._array(name)
             if arr.shape[0] < hi:
                 arr.resize((_capacity(hi),))
-            vals = self.cols[name][lo:hi]
-            writes.append((arr, slice(lo, hi), np.asarray(vals, dtype=str if dtype == "str" else dtype)))
+            writes.append((arr, slice(lo, hi), np.asarray(vals, dtype=dtype)))
         return writes
 
     def apply_row(self, i: int, row: dict[str, Any]) -> None:
@@ -178,25 +207,32 @@ class Table:
         self._records = None
 
     def write_column_values(self, name: str, ids: np.ndarray, values: list[Any]) -> None:
-        """Overwrite ``name`` at ``ids`` on disk and in memory (label / split)."""
-        arr = self.group[name]
+        """Overwrite ``name`` at ``ids`` on disk and in memory (label / split). Every row on disk
+        is at all times its old or its new value: text goes to fresh bytes before its offsets
+        row is re-pointed; numeric rows are rewritten a whole chunk (one atomic file) at a time."""
+        self._check_writable()
         col = self.cols[name]
         for i, v in zip(ids.tolist(), values, strict=True):
             col[i] = _encode(name, v)
-        # write whole touched chunks at once: one read-modify-write per chunk
-        rows = chunk_rows(name)
-        for c in sorted({i // rows for i in ids.tolist()}):
-            lo, hi = c * rows, min((c + 1) * rows, self.n)
-            if COLUMNS[name][0] == "str":
-                arr[lo:hi] = np.asarray(col[lo:hi], dtype=str)
-            else:
+        if COLUMNS[name][0] == "str":
+            byte_writes, offset_writes = self.text[name].put(ids, [str(col[i]) for i in ids.tolist()])
+            for arr, sel, value in byte_writes + offset_writes:  # in this order
+                arr[sel] = value
+        else:
+            arr = self.group[name]
+            for c in sorted({i // ROW_CHUNK for i in ids.tolist()}):  # one read-modify-write per chunk
+                lo, hi = c * ROW_CHUNK, min((c + 1) * ROW_CHUNK, self.n)
                 arr[lo:hi] = col[lo:hi]
         self._records = None
 
     def truncate(self) -> None:
-        """Drop uncommitted rows left by an interrupted writer."""
+        """Drop uncommitted rows (and unreferenced text bytes) left by an interrupted writer."""
+        self._check_writable()
         self._arrays.clear()
-        for name in COLUMNS:
+        for name, (dtype, _) in COLUMNS.items():
+            if dtype == "str":
+                self.text[name].truncate(self.n)
+                continue
             arr = self.group[name]
             if arr.shape[0] > self.n:
                 arr.resize((self.n,))

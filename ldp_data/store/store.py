@@ -6,13 +6,17 @@ Layout (the contract is ``docs/store-format.md``)::
     data/<stream>             per-step arrays concatenated over episodes (images sharded)
     data/action_valid         per-step bool: the action row is real (never fabricated)
     meta/episode_ends         int64, one per episode (Diffusion Policy's convention)
-    meta/episodes/<column>    the episode table, one array per column
-    meta/provenance           JSON strings, one per command that changed the store
+    meta/episodes/<column>    the episode table, one array (numbers) or text group per column
+    meta/provenance           text group: one JSON record per command that changed the store
     .ldp-lock                 the single-writer lock
 
 Appending writes the episode's rows past the committed counts, then its table row, then
 rewrites the root attribute with the new counts. Only that last (atomic) write makes the
 episode visible; a crash before it leaves rows that readers ignore and the next writer drops.
+
+Every array is in a core zarr v3 data type: text is UTF-8 ``bytes`` plus ``offsets`` (``_text.py``).
+A version-1 store (text in zarr-python's ``string`` type) opens read-only until
+``ldp-data migrate`` (``migrate.py``) rewrites it.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import contextlib
 import json
 import time
 import traceback
+import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,11 +42,21 @@ from ldp_data.errors import (
     ReadOnlyStoreError,
     StoreError,
     StoreFormatError,
+    StoreFormatWarning,
 )
-from ldp_data.models import SCHEMA_VERSION, CommitState, EpisodeRecord, ProvenanceRecord, StoreInfo, StreamSpec
+from ldp_data.models import (
+    READABLE_VERSIONS,
+    SCHEMA_VERSION,
+    CommitState,
+    EpisodeRecord,
+    ProvenanceRecord,
+    StoreInfo,
+    StreamSpec,
+)
 from ldp_data.store._direct import DirectAppender, DirectReader, supported
 from ldp_data.store._lock import WriterLock
 from ldp_data.store._table import FLUSH_EVERY, Table, create_columns
+from ldp_data.store._text import TextColumn, create_text_column
 from ldp_data.store.query import Query, as_query
 
 MANAGED_STREAMS = ("action_valid",)
@@ -115,7 +130,15 @@ class Store:
         self.writable = writable
         self._lock = lock
         self.info = self._read_info()
-        self.table = Table(root["meta/episodes"], self.info.commit.n_episodes, self.info.pending_rows)
+        self.format_version = self.info.schema_version
+        if self.format_version != SCHEMA_VERSION:
+            notice = (f"{path}: store format version {self.format_version} (text in zarr-python's 'string' "
+                      f"type, unreadable by other zarr v3 readers) opens read-only with this ldp-data; "
+                      f"run 'ldp-data migrate {path}' to upgrade it in place to version {SCHEMA_VERSION}")
+            if writable:
+                raise StoreError(notice)
+            warnings.warn(notice, StoreFormatWarning, stacklevel=3)
+        self.table = self._load_table()
         self._hashes: dict[str, int] | None = None
         self._op: ProvenanceRecord | None = None
         self._arrays: dict[str, zarr.Array] = {}
@@ -151,7 +174,7 @@ class Store:
             data.create_array("action_valid", shape=(0,), dtype=bool, chunks=(LOWDIM_CHUNK,), fill_value=False)
             meta = root.create_group("meta")
             meta.create_array("episode_ends", shape=(0,), dtype=np.int64, chunks=(LOWDIM_CHUNK,), fill_value=0)
-            meta.create_array("provenance", shape=(0,), dtype=str, chunks=(256,), fill_value="")
+            create_text_column(meta, "provenance", "json")
             create_columns(meta.create_group("episodes"))
             info = StoreInfo(created=_now(), tool_version=__version__, image_codec=image_codec,
                              frames_per_chunk=frames_per_chunk, steps_per_shard=steps_per_shard)
@@ -248,19 +271,19 @@ class Store:
         return start < self._clean_from.get(name, 0)
 
     def _read_info(self) -> StoreInfo:
-        raw = self._root.attrs.get("ldp_data")
-        if not isinstance(raw, dict) or raw.get("format") != "ldp-data-store":
-            raise StoreError(f"{self.path}: a zarr group, but not an ldp-data store")
-        version = raw.get("schema_version")
-        if version != SCHEMA_VERSION:
-            raise StoreError(
-                f"{self.path}: store format version {version}, this ldp-data reads version "
-                f"{SCHEMA_VERSION}; upgrade ldp-data (or migrate the store)"
-            )
-        return StoreInfo.model_validate(raw)
+        return read_info(self._root, self.path)
+
+    def _load_table(self, info: StoreInfo | None = None) -> Table:
+        info = info or self.info
+        return Table(self._root["meta/episodes"], info.commit.n_episodes, info.pending_rows,
+                     version=self.format_version)
 
     def _recover(self) -> None:
         """Drop whatever an interrupted writer left past the commit point."""
+        if self._local_root is not None:
+            from ldp_data.store.migrate import finish_text_groups
+
+            finish_text_groups(self._local_root)  # a migration killed after its commit point
         self._trim()
         self._apply_pending_journal()
 
@@ -371,9 +394,14 @@ class Store:
     ) -> dict[str, np.ndarray]:
         return self.read_steps(ep_id, 0, None, streams, include_stripped=include_stripped)
 
+    def _provenance_strings(self) -> list[str]:
+        if self.format_version == 1:
+            arr = self._root["meta/provenance"]
+            return [str(s) for s in arr[:]] if arr.shape[0] else []
+        return TextColumn(self._root["meta"], "provenance").load()
+
     def provenance(self) -> list[ProvenanceRecord]:
-        arr = self._root["meta/provenance"]
-        return [ProvenanceRecord.model_validate_json(s) for s in arr[:] if s]
+        return [ProvenanceRecord.model_validate_json(s) for s in self._provenance_strings() if s]
 
     def find_hash(self, content_hash: str) -> int | None:
         if self._hashes is None:
@@ -394,8 +422,8 @@ class Store:
         if self._op is not None:  # nested: the outer record covers it
             yield self._op
             return
-        arr = self._root["meta/provenance"]
-        index = len([s for s in arr[:] if s]) if arr.shape[0] else 0
+        column = TextColumn(self._root["meta"], "provenance")
+        index = len([s for s in column.load() if s])
         rec = ProvenanceRecord(index=index, command=command, args=_jsonable(args or {}),
                                tool_version=__version__, started=_now())
         self._op = rec
@@ -409,9 +437,10 @@ class Store:
         finally:
             rec.finished = _now()
             self._op = None
-            if arr.shape[0] < index + 1:
-                arr.resize((index + 1,))
-            arr[index] = rec.model_dump_json()
+            byte_writes, offset_writes = column.put(np.array([index]), [rec.model_dump_json()])
+            for arr, sel, value in byte_writes + offset_writes:  # the record's bytes, then its row
+                arr[sel] = value
+            column.truncate(column.rows)  # no capacity left past the record
 
     def append_episode(self, ep: Episode) -> AppendResult:
         """Validate and append one episode atomically; a duplicate (same hash) adds nothing."""
@@ -503,7 +532,7 @@ class Store:
         try:
             write_concurrently(writes)
         except BaseException:
-            self.table = Table(self._root["meta/episodes"], self.info.commit.n_episodes, self.info.pending_rows)
+            self.table = self._load_table()
             raise
         info.commit = CommitState(n_episodes=i + 1, n_steps=stop, revision=info.commit.revision + 1,
                                   table_rows=table_rows)
@@ -533,7 +562,7 @@ class Store:
         if to.commit.n_episodes > self.n_episodes:
             raise StoreError("rollback target is newer than the store")
         self._commit(to.model_copy(deep=True))
-        self.table = Table(self._root["meta/episodes"], to.commit.n_episodes, to.pending_rows)
+        self.table = self._load_table(to)
         self._hashes = None
         self._recover()
 
@@ -675,6 +704,20 @@ def _pool() -> Any:
 
         _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ldp-compress")
     return _POOL
+
+
+def read_info(root: zarr.Group, path: str) -> StoreInfo:
+    """The root attribute of an ldp-data store of a version this code opens."""
+    raw = root.attrs.get("ldp_data")
+    if not isinstance(raw, dict) or raw.get("format") != "ldp-data-store":
+        raise StoreError(f"{path}: a zarr group, but not an ldp-data store")
+    version = raw.get("schema_version")
+    if version not in READABLE_VERSIONS:
+        raise StoreError(
+            f"{path}: store format version {version}, this ldp-data reads versions "
+            f"{', '.join(map(str, READABLE_VERSIONS))}; upgrade ldp-data"
+        )
+    return StoreInfo.model_validate(raw)
 
 
 def _grow(capacity: int, needed: int, chunk: int) -> int:

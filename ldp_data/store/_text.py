@@ -1,0 +1,183 @@
+"""Variable-length text in core zarr v3 data types (store format version 2).
+
+A text column is a group holding two plain arrays::
+
+    <name>/            group; attribute "ldp_data_text" = TextColumnAttrs
+      bytes            uint8 (B,): the UTF-8 encoded values, back to back
+      offsets          int64 (R, 2): value i is bytes[offsets[i, 0] : offsets[i, 1]]
+
+Any zarr v3 reader decodes it in a few lines. New values always go at the end of ``bytes``
+(past every byte a row points at) and only then does their ``offsets`` row point at them, so a
+row is never torn: an edit interrupted at any moment leaves each row old or new. Bytes no row
+points at — an edited value's old bytes, or an interrupted writer's — are not data; a writer
+trims the array to the largest ``offsets[:, 1]`` when it closes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.core.sync import sync
+
+from ldp_data.errors import StoreError
+from ldp_data.models import TextColumnAttrs
+
+TEXT_ATTR = "ldp_data_text"
+BYTES_CHUNK = 65536  # bytes per chunk: an append rewrites (at most) one such chunk
+OFFSETS_CHUNK = 1024  # rows per chunk of ``offsets`` (16 KB raw)
+
+
+def group_attributes(values: str) -> dict[str, Any]:
+    return {TEXT_ATTR: TextColumnAttrs(values=values).model_dump(mode="json")}  # type: ignore[arg-type]
+
+
+ARRAYS: dict[str, dict[str, Any]] = {
+    "bytes": {"shape": (0,), "dtype": np.uint8, "chunks": (BYTES_CHUNK,), "fill_value": 0},
+    "offsets": {"shape": (0, 2), "dtype": np.int64, "chunks": (OFFSETS_CHUNK, 2), "fill_value": 0},
+}
+
+
+def create_text_column(parent: zarr.Group, name: str, values: str) -> None:
+    group = parent.create_group(name, attributes=group_attributes(values))
+    for child, kw in ARRAYS.items():
+        group.create_array(child, **kw)
+
+
+def create_text_arrays_in(directory: str) -> None:
+    """The two arrays of a text column inside ``directory``, its group metadata left as it is:
+    a migration writes them while the node is still a version-1 array (which zarr would refuse
+    as the parent of new arrays, so each is created as the root of its own directory)."""
+    for child, kw in ARRAYS.items():
+        zarr.create_array(f"{directory}/{child}", zarr_format=3, **kw)
+
+
+def decode(buf: bytes, ranges: np.ndarray, where: str) -> list[str]:
+    """The strings ``buf[a:b]`` for each ``(a, b)`` row of ``ranges``."""
+    if ranges.shape[0] == 0:
+        return []
+    a, b = ranges[:, 0], ranges[:, 1]
+    bad = np.flatnonzero((a < 0) | (b < a) | (b > len(buf)))
+    if bad.size:
+        i = int(bad[0])
+        raise StoreError(f"{where}: row {i}: offsets {ranges[i].tolist()} outside the {len(buf)} bytes stored")
+    if buf.isascii():  # one decode, then character offsets equal byte offsets
+        text = buf.decode("ascii")
+        return [text[x:y] for x, y in ranges.tolist()]
+    out = []
+    for i, (x, y) in enumerate(ranges.tolist()):
+        try:
+            out.append(buf[x:y].decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            raise StoreError(f"{where}: row {i}: not UTF-8 ({exc.reason})") from None
+    return out
+
+
+def read_concurrently(reads: list[tuple[zarr.Array, Any]]) -> list[np.ndarray]:
+    """``arr[sel]`` for every item at once on zarr's event loop."""
+
+    async def run() -> list[Any]:
+        return list(await asyncio.gather(*(arr.async_array.getitem(sel) for arr, sel in reads)))
+
+    return [np.asarray(x) for x in sync(run())] if reads else []
+
+
+def _grow(capacity: int, needed: int, chunk: int) -> int:
+    target = max(needed, int(capacity * 1.5))
+    return -(-target // chunk) * chunk
+
+
+class TextColumn:
+    """One text column: its arrays, and in memory its rows' offsets and the live end of ``bytes``.
+
+    Opened through the parent group by path (``<name>/bytes``), so it also reads a column whose
+    group metadata a migration has not rewritten yet.
+    """
+
+    def __init__(self, parent: zarr.Group, name: str) -> None:
+        self.name = name
+        self.where = f"{parent.path}/{name}" if parent.path else name
+        self.data: zarr.Array = parent[f"{name}/bytes"]  # type: ignore[assignment]
+        self.offsets: zarr.Array = parent[f"{name}/offsets"]  # type: ignore[assignment]
+        self.ranges = np.zeros((0, 2), dtype=np.int64)
+        self.rows = 0  # rows [0, rows) of ``ranges`` are known
+        self.end = 0  # bytes [0, end) may be pointed at; new values go from here
+
+    # -- loading (two concurrent rounds for many columns: offsets, then bytes) ----------------
+    def offsets_read(self, rows: int) -> tuple[zarr.Array, Any]:
+        return self.offsets, slice(0, rows)
+
+    def set_offsets(self, ranges: np.ndarray) -> tuple[zarr.Array, Any] | None:
+        """Take the loaded offsets; return the read of the bytes they point into (None: nothing)."""
+        self.ranges = np.asarray(ranges, dtype=np.int64).reshape(-1, 2).copy()
+        self.rows = self.ranges.shape[0]
+        self.end = int(self.ranges[:, 1].max()) if self.rows else 0
+        if self.end > self.data.shape[0]:
+            raise StoreError(f"{self.where}: offsets point past the {self.data.shape[0]} bytes stored")
+        return (self.data, slice(0, self.end)) if self.end else None
+
+    def values(self, buf: np.ndarray | None) -> list[str]:
+        raw = b"" if buf is None else np.ascontiguousarray(buf, dtype=np.uint8).tobytes()
+        return decode(raw, self.ranges[: self.rows], self.where)
+
+    def load(self, rows: int | None = None) -> list[str]:
+        """Rows ``[0, rows)`` (default: all the offsets array holds), decoded."""
+        rows = self.offsets.shape[0] if rows is None else rows
+        ranges = read_concurrently([self.offsets_read(rows)])[0] if rows else np.zeros((0, 2), np.int64)
+        read = self.set_offsets(ranges)
+        return self.values(read_concurrently([read])[0] if read else None)
+
+    # -- writing --------------------------------------------------------------------------
+    def put(self, ids: np.ndarray, values: list[str]) -> tuple[list[tuple[zarr.Array, Any, Any]],
+                                                               list[tuple[zarr.Array, Any, Any]]]:
+        """Place ``values`` at the end of ``bytes`` and point rows ``ids`` at them (in memory).
+
+        Returns ``(byte_writes, offset_writes)``. Rows that readers may see must get their offset
+        writes only after the byte writes have landed; rows past the commit point may get both at
+        once. Offsets are written in whole chunks from memory, so rows beside ``ids`` in those
+        chunks must be known (rows ``[0, self.rows)``)."""
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        blobs = [v.encode("utf-8") for v in values]
+        lens = np.fromiter((len(b) for b in blobs), dtype=np.int64, count=len(blobs))
+        stops = self.end + np.cumsum(lens)
+        blob = b"".join(blobs)
+        new_end = self.end + len(blob)
+        byte_writes: list[tuple[zarr.Array, Any, Any]] = []
+        if blob:
+            if self.data.shape[0] < new_end:
+                self.data.resize((_grow(self.data.shape[0], new_end, BYTES_CHUNK),))
+            byte_writes.append((self.data, slice(self.end, new_end), np.frombuffer(blob, dtype=np.uint8)))
+        need = int(ids.max()) + 1 if ids.size else 0
+        if need > self.ranges.shape[0]:
+            grown = np.zeros((max(need, self.ranges.shape[0] * 3 // 2 + 16), 2), dtype=np.int64)
+            grown[: self.rows] = self.ranges[: self.rows]
+            self.ranges = grown
+        if need > self.rows:
+            self.ranges[self.rows : need] = (self.end, self.end)  # rows in between: empty values
+        self.ranges[ids, 0] = stops - lens
+        self.ranges[ids, 1] = stops
+        self.rows = max(self.rows, need)
+        self.end = new_end
+        if self.offsets.shape[0] < need:
+            self.offsets.resize((_grow(self.offsets.shape[0], need, OFFSETS_CHUNK), 2))
+        offset_writes: list[tuple[zarr.Array, Any, Any]] = []
+        if ids.size and int(ids.max()) - int(ids.min()) + 1 == ids.size and np.all(np.diff(ids) == 1):
+            lo, hi = int(ids[0]), int(ids[-1]) + 1
+            offset_writes.append((self.offsets, slice(lo, hi), self.ranges[lo:hi].copy()))
+        else:
+            for c in sorted({int(i) // OFFSETS_CHUNK for i in ids.tolist()}):
+                lo, hi = c * OFFSETS_CHUNK, min((c + 1) * OFFSETS_CHUNK, self.rows)
+                offset_writes.append((self.offsets, slice(lo, hi), self.ranges[lo:hi].copy()))
+        return byte_writes, offset_writes
+
+    def truncate(self, rows: int) -> None:
+        """Shrink the arrays to rows ``[0, rows)`` and the bytes they point at."""
+        rows = min(rows, self.rows)
+        self.rows = rows
+        self.end = int(self.ranges[:rows, 1].max()) if rows else 0
+        if self.offsets.shape[0] > rows:
+            self.offsets.resize((rows, 2))
+        if self.data.shape[0] > self.end:
+            self.data.resize((self.end,))
