@@ -46,12 +46,23 @@ def create_text_column(parent: zarr.Group, name: str, values: str) -> None:
         group.create_array(child, **kw)
 
 
-def create_text_arrays_in(directory: str) -> None:
-    """The two arrays of a text column inside ``directory``, its group metadata left as it is:
-    a migration writes them while the node is still a version-1 array (which zarr would refuse
-    as the parent of new arrays, so each is created as the root of its own directory)."""
-    for child, kw in ARRAYS.items():
-        zarr.create_array(f"{directory}/{child}", zarr_format=3, **kw)
+def encode(values: list[str], start: int = 0) -> tuple[bytes, np.ndarray]:
+    """``values`` back to back as UTF-8 from byte ``start`` on, and their ``(n, 2)`` offsets."""
+    blobs = [v.encode("utf-8") for v in values]
+    lens = np.fromiter((len(b) for b in blobs), dtype=np.int64, count=len(blobs))
+    stops = start + np.cumsum(lens)
+    return b"".join(blobs), np.stack([stops - lens, stops], axis=1).reshape(-1, 2)
+
+
+def write_text_arrays_in(directory: str, values: list[str]) -> None:
+    """A text column's two arrays holding ``values``, written inside ``directory`` with its group
+    metadata left as it is: a migration writes them while the node is still a version-1 array
+    (which zarr would refuse as the parent of new arrays, so each is the root of its own store)."""
+    blob, ranges = encode(values)
+    for child, data in (("bytes", np.frombuffer(blob, dtype=np.uint8)), ("offsets", ranges)):
+        arr = zarr.create_array(f"{directory}/{child}", zarr_format=3, **{**ARRAYS[child], "shape": data.shape})
+        if data.size:
+            arr[...] = data
 
 
 def decode(buf: bytes, ranges: np.ndarray, where: str) -> list[str]:
@@ -98,6 +109,7 @@ class TextColumn:
 
     def __init__(self, parent: zarr.Group, name: str) -> None:
         self.name = name
+        self._parent = parent
         self.where = f"{parent.path}/{name}" if parent.path else name
         self.data: zarr.Array = parent[f"{name}/bytes"]  # type: ignore[assignment]
         self.offsets: zarr.Array = parent[f"{name}/offsets"]  # type: ignore[assignment]
@@ -114,6 +126,8 @@ class TextColumn:
         self.ranges = np.asarray(ranges, dtype=np.int64).reshape(-1, 2).copy()
         self.rows = self.ranges.shape[0]
         self.end = int(self.ranges[:, 1].max()) if self.rows else 0
+        if self.end > self.data.shape[0]:  # a writer re-pointed rows to bytes appended since we opened
+            self.data = self._parent[f"{self.name}/bytes"]  # type: ignore[assignment]
         if self.end > self.data.shape[0]:
             raise StoreError(f"{self.where}: offsets point past the {self.data.shape[0]} bytes stored")
         return (self.data, slice(0, self.end)) if self.end else None
@@ -139,10 +153,7 @@ class TextColumn:
         once. Offsets are written in whole chunks from memory, so rows beside ``ids`` in those
         chunks must be known (rows ``[0, self.rows)``)."""
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-        blobs = [v.encode("utf-8") for v in values]
-        lens = np.fromiter((len(b) for b in blobs), dtype=np.int64, count=len(blobs))
-        stops = self.end + np.cumsum(lens)
-        blob = b"".join(blobs)
+        blob, ranges = encode(values, self.end)
         new_end = self.end + len(blob)
         byte_writes: list[tuple[zarr.Array, Any, Any]] = []
         if blob:
@@ -156,8 +167,7 @@ class TextColumn:
             self.ranges = grown
         if need > self.rows:
             self.ranges[self.rows : need] = (self.end, self.end)  # rows in between: empty values
-        self.ranges[ids, 0] = stops - lens
-        self.ranges[ids, 1] = stops
+        self.ranges[ids] = ranges
         self.rows = max(self.rows, need)
         self.end = new_end
         if self.offsets.shape[0] < need:

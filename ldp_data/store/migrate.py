@@ -26,7 +26,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import zarr
 
 from ldp_data import __version__
@@ -35,7 +34,7 @@ from ldp_data.models import SCHEMA_VERSION, ProvenanceRecord
 from ldp_data.store import _direct
 from ldp_data.store._lock import WriterLock
 from ldp_data.store._table import BIG_COLUMNS, JSON_COLUMNS, TEXT_COLUMNS, Table
-from ldp_data.store._text import TextColumn, create_text_arrays_in, group_attributes
+from ldp_data.store._text import group_attributes, write_text_arrays_in
 
 TEXT_NODES = [f"meta/episodes/{name}" for name in TEXT_COLUMNS] + ["meta/provenance"]
 
@@ -152,12 +151,5 @@ def _stage_v1_to_v2(root: zarr.Group, p: Path, info: Any) -> int:
             values = [str(v) for v in table.cols[name][:rows]]
         for child in ("bytes", "offsets"):
             _remove_tree(p / node / child)  # a stage left by a killed run
-        create_text_arrays_in(str(p / node))
-        parent, name = node.rsplit("/", 1)
-        column = TextColumn(root[parent], name)
-        if values:
-            byte_writes, offset_writes = column.put(np.arange(len(values)), values)
-            for arr, sel, value in byte_writes + offset_writes:
-                arr[sel] = value
-            column.truncate(len(values))
+        write_text_arrays_in(str(p / node), values)
     return len(records)
