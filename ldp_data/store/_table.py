@@ -12,6 +12,7 @@ small even for 10^5 episodes — with every array read at once.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -69,7 +70,7 @@ class Table:
     """In-memory copy of the committed columns plus write-through helpers."""
 
     def __init__(self, group: zarr.Group, n: int, pending: list[dict[str, Any]] | None = None,
-                 *, version: int = 2) -> None:
+                 *, version: int = 2, local_root: Path | None = None) -> None:
         """Load rows ``[0, n)``: the first ``n - len(pending)`` from the column arrays, the rest
         (small columns only; big ones are always in the arrays) from the commit record.
         ``version`` 1 reads text columns of zarr-python's ``string`` type (nothing is written)."""
@@ -82,7 +83,7 @@ class Table:
         upto = {name: n if name in BIG_COLUMNS else flushed for name in COLUMNS}
         plain = [name for name, (dtype, _) in COLUMNS.items() if dtype != "str" or version == 1]
         if version != 1:
-            self.text = {name: TextColumn(group, name) for name in TEXT_COLUMNS}
+            self.text = {name: TextColumn(group, name, local_root) for name in TEXT_COLUMNS}
         wanted = [name for name in plain if upto[name]]
         loaded = dict(zip(wanted, read_concurrently([(group[name], slice(0, upto[name])) for name in wanted]),
                           strict=True))
@@ -164,28 +165,36 @@ class Table:
         if self.version != 2:
             raise AssertionError("a version-1 table is read-only")  # Store refuses to open it for writing
 
-    def big_writes(self, i: int, row: dict[str, Any]) -> list[tuple[zarr.Array, Any, Any]]:
+    def big_writes(self, i: int, row: dict[str, Any]) -> list[Any]:
         """Writes of row ``i``'s big columns (past the commit point), issued with the episode's data."""
         self._check_writable()
         writes = []
         for name in BIG_COLUMNS:
-            byte_writes, offset_writes = self.text[name].put(
-                np.array([i]), [_encode(name, row.get(name, COLUMNS[name][1]))])
-            writes += byte_writes + offset_writes
+            value = _encode(name, row.get(name, COLUMNS[name][1]))
+            column = self.text[name]
+            if column.rows == i:
+                writes += column.append([value])
+            else:
+                byte_writes, offset_writes = column.put(np.array([i]), [value])
+                writes += byte_writes + offset_writes
         return writes
 
-    def flush_writes(self, lo: int, hi: int) -> list[tuple[zarr.Array, Any, Any]]:
+    def flush_writes(self, lo: int, hi: int) -> list[Any]:
         """Writes that put in-memory rows ``[lo, hi)`` of the small columns into the arrays (past
         ``table_rows``, so all of them may be issued at once)."""
         self._check_writable()
-        writes: list[tuple[zarr.Array, Any, Any]] = []
+        writes: list[Any] = []
         for name, (dtype, _) in COLUMNS.items():
             if name in BIG_COLUMNS or hi <= lo:
                 continue
             vals = self.cols[name][lo:hi]
             if dtype == "str":
-                byte_writes, offset_writes = self.text[name].put(np.arange(lo, hi), [str(v) for v in vals])
-                writes += byte_writes + offset_writes
+                column = self.text[name]
+                if column.rows == lo:
+                    writes += column.append([str(v) for v in vals])
+                else:
+                    byte_writes, offset_writes = column.put(np.arange(lo, hi), [str(v) for v in vals])
+                    writes += byte_writes + offset_writes
                 continue
             arr = self._array(name)
             if arr.shape[0] < hi:

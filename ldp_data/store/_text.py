@@ -16,6 +16,8 @@ trims the array to the largest ``offsets[:, 1]`` when it closes.
 from __future__ import annotations
 
 import asyncio
+from functools import partial
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,6 +26,7 @@ from zarr.core.sync import sync
 
 from ldp_data.errors import StoreError
 from ldp_data.models import TextColumnAttrs
+from ldp_data.store._direct import DirectAppender, supported
 
 TEXT_ATTR = "ldp_data_text"
 BYTES_CHUNK = 65536  # bytes per chunk: an append rewrites (at most) one such chunk
@@ -107,9 +110,11 @@ class TextColumn:
     group metadata a migration has not rewritten yet.
     """
 
-    def __init__(self, parent: zarr.Group, name: str) -> None:
+    def __init__(self, parent: zarr.Group, name: str, local_root: Path | None = None) -> None:
         self.name = name
         self._parent = parent
+        self._local_root = local_root
+        self._apps: tuple[DirectAppender, DirectAppender] | None = None  # (bytes, offsets) at their ends
         self.where = f"{parent.path}/{name}" if parent.path else name
         self.data: zarr.Array = parent[f"{name}/bytes"]  # type: ignore[assignment]
         self.offsets: zarr.Array = parent[f"{name}/offsets"]  # type: ignore[assignment]
@@ -144,34 +149,63 @@ class TextColumn:
         return self.values(read_concurrently([read])[0] if read else None)
 
     # -- writing --------------------------------------------------------------------------
-    def put(self, ids: np.ndarray, values: list[str]) -> tuple[list[tuple[zarr.Array, Any, Any]],
-                                                               list[tuple[zarr.Array, Any, Any]]]:
-        """Place ``values`` at the end of ``bytes`` and point rows ``ids`` at them (in memory).
-
-        Returns ``(byte_writes, offset_writes)``. Rows that readers may see must get their offset
-        writes only after the byte writes have landed; rows past the commit point may get both at
-        once. Offsets are written in whole chunks from memory, so rows beside ``ids`` in those
-        chunks must be known (rows ``[0, self.rows)``)."""
-        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-        blob, ranges = encode(values, self.end)
-        new_end = self.end + len(blob)
-        byte_writes: list[tuple[zarr.Array, Any, Any]] = []
-        if blob:
-            if self.data.shape[0] < new_end:
-                self.data.resize((_grow(self.data.shape[0], new_end, BYTES_CHUNK),))
-            byte_writes.append((self.data, slice(self.end, new_end), np.frombuffer(blob, dtype=np.uint8)))
+    def _place(self, ids: np.ndarray, values: list[str]) -> tuple[bytes, np.ndarray, int]:
+        """Give ``values`` bytes at the end and point rows ``ids`` at them, in memory (growing the
+        arrays' shapes as needed). Returns the bytes, their offsets and where they start."""
+        start = self.end
+        blob, ranges = encode(values, start)
+        new_end = start + len(blob)
+        if self.data.shape[0] < new_end:
+            self.data.resize((_grow(self.data.shape[0], new_end, BYTES_CHUNK),))
         need = int(ids.max()) + 1 if ids.size else 0
         if need > self.ranges.shape[0]:
             grown = np.zeros((max(need, self.ranges.shape[0] * 3 // 2 + 16), 2), dtype=np.int64)
             grown[: self.rows] = self.ranges[: self.rows]
             self.ranges = grown
         if need > self.rows:
-            self.ranges[self.rows : need] = (self.end, self.end)  # rows in between: empty values
+            self.ranges[self.rows : need] = (start, start)  # rows in between: empty values
         self.ranges[ids] = ranges
         self.rows = max(self.rows, need)
         self.end = new_end
         if self.offsets.shape[0] < need:
             self.offsets.resize((_grow(self.offsets.shape[0], need, OFFSETS_CHUNK), 2))
+        return blob, ranges, start
+
+    def append(self, values: list[str]) -> list[Any]:
+        """Writes of ``values`` as the next rows, past the commit point (issue them in any order):
+        on a local store direct appends (callables) that keep each array's open chunk in memory,
+        else zarr writes ``(array, selection, value)``."""
+        lo = self.rows
+        if self._apps is None and self._local_root is not None and supported(self.data, self._local_root) \
+                and supported(self.offsets, self._local_root):
+            self._apps = (DirectAppender(self.data, self._local_root, self.end),
+                          DirectAppender(self.offsets, self._local_root, self.rows))
+        if self._apps is None:
+            byte_writes, offset_writes = self.put(np.arange(lo, lo + len(values)), values)
+            return byte_writes + offset_writes
+        heap, offs = self._apps
+        blob, ranges, start = self._place(np.arange(lo, lo + len(values)), values)
+        if heap.end != start or offs.end != lo:
+            raise AssertionError(f"{self.where}: appender out of step")  # a write went around it
+        out: list[Any] = [partial(offs.append, ranges, len(values))]
+        if blob:
+            out.append(partial(heap.append, np.frombuffer(blob, dtype=np.uint8), len(blob)))
+        return out
+
+    def put(self, ids: np.ndarray, values: list[str]) -> tuple[list[tuple[zarr.Array, Any, Any]],
+                                                               list[tuple[zarr.Array, Any, Any]]]:
+        """Place ``values`` at the end of ``bytes`` and point rows ``ids`` at them (in memory).
+
+        Returns zarr writes ``(byte_writes, offset_writes)``. Rows that readers may see must get
+        their offset writes only after the byte writes have landed; rows past the commit point
+        may get both at once. Offsets are written in whole chunks from memory, so rows beside
+        ``ids`` in those chunks must be known (rows ``[0, self.rows)``)."""
+        self._apps = None  # these writes go around the appenders: they reload from disk when next used
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        blob, _, start = self._place(ids, values)
+        byte_writes: list[tuple[zarr.Array, Any, Any]] = []
+        if blob:
+            byte_writes.append((self.data, slice(start, self.end), np.frombuffer(blob, dtype=np.uint8)))
         offset_writes: list[tuple[zarr.Array, Any, Any]] = []
         if ids.size and int(ids.max()) - int(ids.min()) + 1 == ids.size and np.all(np.diff(ids) == 1):
             lo, hi = int(ids[0]), int(ids[-1]) + 1
@@ -184,6 +218,7 @@ class TextColumn:
 
     def truncate(self, rows: int) -> None:
         """Shrink the arrays to rows ``[0, rows)`` and the bytes they point at."""
+        self._apps = None
         rows = min(rows, self.rows)
         self.rows = rows
         self.end = int(self.ranges[:rows, 1].max()) if rows else 0

@@ -129,6 +129,7 @@ class Store:
         self.path = path
         self.writable = writable
         self._lock = lock
+        self._local_root = None if "://" in path else Path(path)
         self.info = self._read_info()
         self.format_version = self.info.schema_version
         if self.format_version != SCHEMA_VERSION:
@@ -143,7 +144,6 @@ class Store:
         self._op: ProvenanceRecord | None = None
         self._arrays: dict[str, zarr.Array] = {}
         self._clean_from: dict[str, int] = {}  # stream -> first row never written since recovery
-        self._local_root = None if "://" in path else Path(path)
         self._appenders: dict[str, DirectAppender | None] = {}
         self._readers: dict[str, DirectReader | None] = {}
         if writable:
@@ -276,7 +276,7 @@ class Store:
     def _load_table(self, info: StoreInfo | None = None) -> Table:
         info = info or self.info
         return Table(self._root["meta/episodes"], info.commit.n_episodes, info.pending_rows,
-                     version=self.format_version)
+                     version=self.format_version, local_root=self._local_root if self.writable else None)
 
     def _recover(self) -> None:
         """Drop whatever an interrupted writer left past the commit point."""
@@ -545,7 +545,11 @@ class Store:
         self._check_writable()
         if not self.info.pending_rows:
             return
-        write_concurrently(self.table.flush_writes(self.info.commit.table_rows, self.n_episodes))
+        try:
+            write_concurrently(self.table.flush_writes(self.info.commit.table_rows, self.n_episodes))
+        except BaseException:
+            self.table = self._load_table()  # in-memory append state may be ahead of the disk
+            raise
         info = self.info.model_copy(deep=True)
         info.pending_rows = []
         info.commit.table_rows = self.n_episodes
@@ -727,16 +731,23 @@ def _grow(capacity: int, needed: int, chunk: int) -> int:
     return -(-target // chunk) * chunk
 
 
-def write_concurrently(writes: list[tuple[zarr.Array, Any, Any]]) -> None:
-    """Issue ``arr[sel] = value`` for every item at once on zarr's event loop."""
+def write_concurrently(writes: list[Any]) -> None:
+    """Issue ``arr[sel] = value`` for every ``(arr, sel, value)`` item at once on zarr's event
+    loop; call the callable items (direct appends) first."""
     import asyncio
 
     from zarr.core.sync import sync
 
-    async def run() -> None:
-        await asyncio.gather(*(arr.async_array.setitem(sel, value) for arr, sel, value in writes))
+    for w in writes:
+        if callable(w):
+            w()
+    zarr_writes = [w for w in writes if not callable(w)]
 
-    sync(run())
+    async def run() -> None:
+        await asyncio.gather(*(arr.async_array.setitem(sel, value) for arr, sel, value in zarr_writes))
+
+    if zarr_writes:
+        sync(run())
 
 
 def _iter_arrays(group: zarr.Group, prefix: str = "") -> Iterator[tuple[str, zarr.Array]]:
