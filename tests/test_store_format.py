@@ -130,17 +130,25 @@ def _episode(n: int, seed: int, *, actions: bool = True, image: bool = True, **k
 
 def test_tensorstore_reads_every_array_of_a_store_with_every_stream_kind(store_path: Path) -> None:
     pytest.importorskip("tensorstore")
-    with Store.create(store_path, steps_per_shard=8) as st, st.operation("ingest", {"n": 70}):
-        for i in range(70):  # past one batch of pending table rows (64)
-            kind = i % 5
-            ep = _episode(3 + i % 4, i, actions=kind != 2, image=kind != 4, optimal=[True, False, None][i % 3],
-                          success=[True, False, None][i % 3], quality="better" if kind == 0 else None,
-                          tags=["mask/train"] if i % 2 else [], attrs={"operator": "Zoë 😀", "i": i},
-                          source_uri="démo.hdf5" if i == 7 else "mem.hdf5",
-                          report={"sync": {"skew_ms": 1.5}} if kind == 3 else None, terminal_obs=kind == 1)
-            if kind == 1:
-                ep.streams["action"][-1] = np.nan  # a final observation without an action
-            st.append_episode(ep)
+    def make(i: int) -> Episode:
+        kind = i % 5
+        ep = _episode(3 + i % 4, i, actions=kind != 2, image=kind != 4, optimal=[True, False, None][i % 3],
+                      success=[True, False, None][i % 3], quality="better" if kind == 0 else None,
+                      tags=["mask/train"] if i % 2 else [], attrs={"operator": "Zoë 😀", "i": i, "model": "x" * 3000},
+                      source_uri="démo.hdf5" if i == 7 else "mem.hdf5",
+                      report={"sync": {"skew_ms": 1.5}} if kind == 3 else None, terminal_obs=kind == 1)
+        if kind == 1:
+            ep.streams["action"][-1] = np.nan  # a final observation without an action
+        return ep
+
+    with Store.create(store_path, steps_per_shard=8) as st, st.operation("ingest", {"n": 40}):
+        for i in range(40):
+            st.append_episode(make(i))
+    # reopened: appends continue partly filled chunks; past one batch of pending rows (64); the
+    # attrs column's bytes cross several 64 KB chunks
+    with Store.open(store_path, mode="a") as st, st.operation("ingest", {"n": 30}):
+        for i in range(40, 70):
+            st.append_episode(make(i))
     with Store.open(store_path, mode="a") as st:
         label(st, "id in 10..14", LabelChange(strip_actions=True))
         label(st, "optimal=true", LabelChange(add_tags=["reviewed", "qualité"], quality="okay"))
@@ -252,9 +260,9 @@ def test_cli_migrate_and_the_one_line_notice(tmp_path: Path) -> None:
     assert proc.returncode == 0 and "already format version" in proc.stderr
 
 
-def _migrate_in_child(path: Path, limit: int) -> tuple[int, int]:
-    """Run ``migrate(path)`` in a forked child that SIGKILLs itself just before its ``limit``-th
-    file write or tree deletion (0: never). Returns ``(signal or 0, writes counted)``."""
+def _migrate_in_child(path: Path, limit: int, action: Any = None) -> tuple[int, int]:
+    """Run ``migrate(path)`` (or ``action()``) in a forked child that SIGKILLs itself just before
+    its ``limit``-th file write or tree deletion (0: never). Returns ``(signal or 0, writes)``."""
     import zarr.storage._local as local
 
     from ldp_data.store import _direct
@@ -285,7 +293,7 @@ def _migrate_in_child(path: Path, limit: int) -> tuple[int, int]:
             mig._remove_tree = wrap(mig._remove_tree, True)  # deletions of staged / old trees
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                mig.migrate(path)
+                action() if action is not None else mig.migrate(path)
             os.write(write_fd, str(count[0]).encode())
             os._exit(0)
         except BaseException:  # noqa: BLE001 - report as a distinct exit code
@@ -372,3 +380,43 @@ def test_migrate_killed_anywhere_opens_and_a_rerun_completes(tmp_path: Path, eve
             assert not (path / node / "c").exists(), (k, node)
         shutil.rmtree(path)
     assert 1 in versions and SCHEMA_VERSION in versions  # kills fell both sides of the commit point
+
+
+@pytest.mark.parametrize("every", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_killed_label_leaves_every_text_row_whole(store_path: Path, every: bool) -> None:
+    """kill -9 at a write (every write, when slow tests run) of a label that edits text (tags, quality) and flags: a reader sees
+    each row old or new, never torn; the next writer finishes (journal) or never started it."""
+    with Store.create(store_path) as st, st.operation("ingest"):
+        for i in range(30):
+            st.append_episode(_episode(3, i, image=False, tags=["mask/train"] if i % 2 else [], quality="okay"))
+    before = Store.open(store_path).episodes()
+    pristine = store_path.with_name("pristine.zarr")
+    shutil.copytree(store_path, pristine)
+
+    def edit() -> None:
+        with Store.open(store_path, mode="a") as st:
+            label(st, "id in 3..26", LabelChange(add_tags=["reviewed — ok"], quality="better", optimal=False))
+
+    sig, n_writes = _migrate_in_child(store_path, 0, edit)
+    assert sig == 0 and n_writes > 5
+    after = Store.open(store_path).episodes()
+    assert after != before and sum(a != b for a, b in zip(after, before, strict=True)) == 24
+    for k in range(1, n_writes + 1) if every else sorted({1, n_writes // 3, n_writes // 2, 2 * n_writes // 3}):
+        shutil.rmtree(store_path)
+        shutil.copytree(pristine, store_path)
+        assert _migrate_in_child(store_path, k, edit)[0] == signal.SIGKILL, k
+        seen = Store.open(store_path).episodes()  # a reader, before any writer recovers
+        for r, b, a in zip(seen, before, after, strict=True):  # columns land one by one, each whole
+            for field, value in r.model_dump().items():
+                assert value in (getattr(b, field), getattr(a, field)), (k, r.id, field, value)
+        with Store.open(store_path, mode="a"):
+            pass  # recovery: re-applies the journal if it was written
+        final = Store.open(store_path).episodes()
+        assert final in (before, after), k
+        assert_tensorstore_text_matches(store_path)
+
+
+def assert_tensorstore_text_matches(path: Path) -> None:
+    pytest.importorskip("tensorstore")
+    st = Store.open(path)
+    assert records_from_columns(path, st.n_episodes) == st.episodes()
