@@ -16,7 +16,7 @@ import pytest
 
 from ldp_data.curation import LabelChange, label, split_fractions
 from ldp_data.episode import Episode, StreamInfo
-from ldp_data.errors import StoreError, StoreFormatWarning
+from ldp_data.errors import ReadOnlyStoreError, StoreError, StoreFormatWarning
 from ldp_data.models import SCHEMA_VERSION, EpisodeRecord, ProvenanceRecord
 from ldp_data.store import Store
 from ldp_data.store.migrate import TEXT_NODES, migrate
@@ -212,6 +212,8 @@ def test_version_1_store_opens_read_only_until_migrated(tmp_path: Path) -> None:
     assert_same_store(_facts(path), migrated=False)  # this version reads it as version 1 did
     with pytest.raises(StoreError, match=r"format version 1 .*run 'ldp-data migrate"):
         Store.open(path, mode="a")
+    with pytest.raises(ReadOnlyStoreError, match="ldp-data migrate"):
+        label(st, "id=0", LabelChange(add_tags=["x"]))
     with pytest.raises(StoreError, match="ldp-data migrate"):
         Store.open_or_create(path)
 

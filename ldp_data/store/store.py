@@ -410,6 +410,11 @@ class Store:
 
     # -- writing -------------------------------------------------------------------------
     def _check_writable(self) -> None:
+        if not self.writable and self.format_version != SCHEMA_VERSION:
+            raise ReadOnlyStoreError(
+                f"{self.path}: store format version {self.format_version} is read-only with this ldp-data; "
+                f"run 'ldp-data migrate {self.path}' first"
+            )
         if not self.writable:
             raise ReadOnlyStoreError(
                 f"{self.path}: opened read-only; use Store.open(path, mode='a') to write"
