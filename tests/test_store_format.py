@@ -422,3 +422,20 @@ def assert_tensorstore_text_matches(path: Path) -> None:
     pytest.importorskip("tensorstore")
     st = Store.open(path)
     assert records_from_columns(path, st.n_episodes) == st.episodes()
+
+
+def test_text_group_attributes_follow_their_schema(store_path: Path) -> None:
+    jsonschema = pytest.importorskip("jsonschema")
+    import zarr
+
+    from ldp_data.schemas import SCHEMA_DIR
+
+    schema = json.loads((SCHEMA_DIR / "text-column.schema.json").read_text())
+    Store.create(store_path).close()
+    root = zarr.open_group(str(store_path), mode="r")
+    kinds = {}
+    for node in TEXT_NODES:
+        attrs = root[node].attrs["ldp_data_text"]
+        jsonschema.validate(attrs, schema)
+        kinds[node.rsplit("/", 1)[-1]] = attrs["values"]
+    assert kinds["tags"] == kinds["attrs"] == kinds["provenance"] == "json" and kinds["task"] == "text"
