@@ -12,7 +12,7 @@ from pathlib import Path
 from pydantic import BaseModel
 
 from ldp_data.interop.models import DPZarrAttrs, HFSidecar, LeRobotSidecar, RobomimicAttrs
-from ldp_data.models import EpisodeRecord, ProvenanceRecord, StoreInfo, StreamSpec
+from ldp_data.models import EpisodeRecord, ProvenanceRecord, StoreInfo, StreamSpec, TextColumnAttrs
 from ldp_data.recipes import Recipe
 from ldp_data.sources.teleop.mapping import TeleopMapping
 from ldp_data.studies import Study
@@ -22,6 +22,7 @@ SCHEMA_MODELS: dict[str, type[BaseModel]] = {
     "stream-spec": StreamSpec,
     "episode-record": EpisodeRecord,
     "provenance-record": ProvenanceRecord,
+    "text-column": TextColumnAttrs,
     "teleop-mapping": TeleopMapping,
     "interop-hf-sidecar": HFSidecar,
     "interop-lerobot-sidecar": LeRobotSidecar,
