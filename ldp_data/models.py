@@ -93,6 +93,12 @@ class EpisodeRecord(BaseModel):
     streams: list[str] = Field(default_factory=list, description="streams this episode has")
     terminal_obs: bool = Field(default=False, description="last row is a final observation, no action")
     ingest: int = Field(default=-1, description="index of the provenance record that added it")
+    scores: dict[str, float] = Field(
+        default_factory=dict, description="derived quality scores, column name -> value, e.g. {'score.mi': 0.41}"
+                                          " (only the episode's scored columns; `ldp-data score`)")
+    trim_head: int = Field(default=0, description="steps hidden at the start by `ldp-data trim` (start/length"
+                                                  " describe the kept steps)")
+    trim_tail: int = Field(default=0, description="steps hidden at the end by `ldp-data trim`")
 
     @property
     def stop(self) -> int:

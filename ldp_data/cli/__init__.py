@@ -32,6 +32,7 @@ COMMAND_MODULES = [
     "ldp_data.cli.teleop",
     "ldp_data.cli.sim",
     "ldp_data.cli.interop",
+    "ldp_data.cli.score_cmds",
 ]
 
 for _name in COMMAND_MODULES:

@@ -133,6 +133,11 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             "--grasp-offset", help="Metres to move the grasp point off the object (scripted).")] = None,
         early_release: Annotated[float | None, typer.Option(
             "--early-release", help="Probability of opening the gripper while carrying (scripted).")] = None,
+        idle_head: Annotated[int | None, typer.Option(
+            "--idle-head", help="Steps of standing still before starting (scripted).")] = None,
+        pause_prob: Annotated[float | None, typer.Option(
+            "--pause-prob", help="Chance per step of pausing for --pause-steps steps (scripted).")] = None,
+        pause_steps: Annotated[int | None, typer.Option("--pause-steps", help="Length of one pause (scripted).")] = None,
         stop_on_success: Annotated[bool, typer.Option(
             "--stop-on-success/--no-stop-on-success", help="End an attempt at its first success.")] = True,
         success_optimal: Annotated[bool, typer.Option(
@@ -158,14 +163,18 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         if workers < 1:
             raise ConfigError(f"--workers: must be at least 1, got {workers}")
         pert = None
-        if any(v is not None for v in (action_noise, grasp_offset, early_release)):
+        if any(v is not None for v in (action_noise, grasp_offset, early_release, idle_head, pause_prob, pause_steps)):
             if policy not in ("scripted", "scripted-noisy"):
-                raise ConfigError("--action-noise/--grasp-offset/--early-release apply to scripted policies only")
+                raise ConfigError("--action-noise/--grasp-offset/--early-release/--idle-head/--pause-* apply to "
+                                  "scripted policies only")
             base = Perturbation.noisy_default() if policy == "scripted-noisy" else Perturbation()
             pert = Perturbation(
                 action_noise_std=base.action_noise_std if action_noise is None else action_noise,
                 grasp_offset=base.grasp_offset if grasp_offset is None else grasp_offset,
                 early_release_prob=base.early_release_prob if early_release is None else early_release,
+                idle_head=base.idle_head if idle_head is None else idle_head,
+                pause_prob=base.pause_prob if pause_prob is None else pause_prob,
+                pause_steps=base.pause_steps if pause_steps is None else pause_steps,
             )
         elif policy == "scripted-noisy":
             pert = Perturbation.noisy_default()

@@ -8,7 +8,8 @@ locations (bin, peg) from the env once per episode in :meth:`bind`. The randomis
 env's own initial-state sampling: reset the env with a seed and the expert follows the objects.
 
 Failures on purpose (:class:`Perturbation`): Gaussian action noise, a grasp point offset from the
-object, and an early release of the gripper — the failure modes of an under-trained policy.
+object, and an early release of the gripper — the failure modes of an under-trained policy —
+plus idle time (a still head, random pauses), as in hesitant teleoperation.
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ class Perturbation:
     action_noise_std: float = 0.0  # Gaussian std added to the 6 arm dims of every action
     grasp_offset: float = 0.0  # metres: grasp target moved this far in a random xy direction
     early_release_prob: float = 0.0  # chance per episode of opening the gripper while carrying
+    idle_head: int = 0  # steps of standing still (zero arm action) before starting
+    pause_prob: float = 0.0  # chance per step of stopping for ``pause_steps`` (a hesitating operator)
+    pause_steps: int = 0
 
     @classmethod
     def noisy_default(cls) -> Perturbation:
@@ -121,8 +125,16 @@ class ScriptedExpert:
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         if self._plan is None:
             self._start(obs)
-        action = self._control(obs)
         p = self.perturbation
+        if self._pause_left == 0 and p.pause_prob > 0 and p.pause_steps > 0 and self.rng.uniform() < p.pause_prob:
+            self._pause_left = p.pause_steps
+        if self._pause_left > 0:  # standing still: the plan does not advance
+            self._pause_left -= 1
+            still = np.zeros(7)
+            still[6] = self._grip
+            return still[None, :]
+        action = self._control(obs)
+        self._grip = float(action[6])
         if p.action_noise_std > 0:
             action[:6] += self.rng.normal(0.0, p.action_noise_std, size=6)
         return np.clip(action, -1.0, 1.0)[None, :]
@@ -136,6 +148,8 @@ class ScriptedExpert:
         self._target_rot: np.ndarray | None = None
         self._release_at: int | None = None
         self._t = 0
+        self._pause_left = 0
+        self._grip = -1.0
 
     def _start(self, obs: dict[str, np.ndarray]) -> None:
         p = self.perturbation
@@ -144,6 +158,7 @@ class ScriptedExpert:
             a = self.rng.uniform(0, 2 * np.pi)
             self._grasp_offset[:2] = p.grasp_offset * np.array([np.cos(a), np.sin(a)])
         self._early_release = bool(self.rng.uniform() < p.early_release_prob)
+        self._pause_left = max(0, int(p.idle_head))
         self._target_rot = self.grasp_rotation(obs)
         self._plan = self.plan(obs)
 

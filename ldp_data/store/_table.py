@@ -14,6 +14,7 @@ import numpy as np
 import zarr
 
 from ldp_data.models import EpisodeRecord
+from ldp_data.store import _extra
 
 ROW_CHUNK = 1024
 BIG_COLUMNS = {"attrs": 16, "report": 16}  # large JSON values: small chunks keep appends O(1)
@@ -82,6 +83,7 @@ class Table:
             if name not in BIG_COLUMNS and pending:
                 data = np.concatenate([data, np.asarray([row[name] for row in pending], dtype=dtype)])
             self.cols[name] = data
+        self.extra = _extra.load_extra(group, n)  # derived columns: score.*, trim.*
         self._records: list[EpisodeRecord] | None = None
         self._arrays: dict[str, zarr.Array] = {}
 
@@ -89,10 +91,12 @@ class Table:
     def record(self, i: int) -> EpisodeRecord:
         c = self.cols
         stripped = bool(c["actions_stripped"][i])
+        head = int(_extra.extra_value(self.extra, "trim.head", i))
+        tail = int(_extra.extra_value(self.extra, "trim.tail", i))
         return EpisodeRecord(
             id=i,
-            start=int(c["start"][i]),
-            length=int(c["length"][i]),
+            start=int(c["start"][i]) + head,  # a trimmed episode reads as its kept steps
+            length=int(c["length"][i]) - head - tail,
             source_kind=str(c["source_kind"][i]),
             source_uri=str(c["source_uri"][i]),
             source_key=str(c["source_key"][i]),
@@ -106,8 +110,12 @@ class Table:
             tags=json.loads(c["tags"][i] or "[]"),
             splits=json.loads(c["splits"][i] or "{}"),
             streams=json.loads(c["streams"][i] or "[]"),
-            terminal_obs=bool(c["terminal_obs"][i]),
+            terminal_obs=bool(c["terminal_obs"][i]) and tail == 0,
             ingest=int(c["ingest"][i]),
+            scores={k: float(v[i]) for k, v in self.extra.items()
+                    if k.startswith(_extra.SCORE_PREFIX) and i < v.shape[0] and np.isfinite(v[i])},
+            trim_head=head,
+            trim_tail=tail,
         )
 
     def get(self, i: int) -> EpisodeRecord:
@@ -177,6 +185,14 @@ class Table:
         self.n = max(self.n, i + 1)
         self._records = None
 
+    def set_extra(self, name: str, values: np.ndarray | None) -> None:
+        """After a derived column was written (or dropped, ``None``): reflect it in memory."""
+        if values is None:
+            self.extra.pop(name, None)
+        else:
+            self.extra[name] = np.asarray(values, dtype=_extra.dtype_fill(name)[0])
+        self._records = None
+
     def write_column_values(self, name: str, ids: np.ndarray, values: list[Any]) -> None:
         """Overwrite ``name`` at ``ids`` on disk and in memory (label / split)."""
         arr = self.group[name]
@@ -200,6 +216,7 @@ class Table:
             arr = self.group[name]
             if arr.shape[0] > self.n:
                 arr.resize((self.n,))
+        _extra.truncate(self.group, self.n)  # a derived value never outlives its episode
 
 
 def _capacity(n: int) -> int:

@@ -15,6 +15,11 @@ Fields: ``id``, ``length``, ``start`` (numbers: ``= != < <= > >=``, ``in A..B`` 
 ``tag:NAME`` holds when the episode has the tag (globs allowed, e.g. ``tag:*_train``);
 ``split:NAME=PART`` when the episode is in that part of that split (``split:NAME`` — in any part).
 ``not`` negates one clause. The empty query selects every episode.
+
+Scores (``ldp-data score``): ``score.NAME OP VALUE`` with ``OP`` one of ``< <= > >= = !=`` and
+``VALUE`` a number or a quantile ``qNN`` of that score over every scored episode of the store
+(``score.mi < q25``: the lowest quarter); ``score.NAME=none`` selects the unscored episodes.
+An unscored episode matches no comparison. A score the store does not have is an error.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ class Query:
 
     text: str
     predicates: tuple[Predicate, ...]
+    score_clauses: tuple[ScoreClause, ...] = ()
 
     @classmethod
     def parse(cls, text: str | None) -> Query:
@@ -50,17 +56,27 @@ class Query:
         if not text or text == "all":
             return cls(text="", predicates=())
         clauses = re.split(r"\s+and\s+", text)
-        return cls(text=text, predicates=tuple(_parse_clause(c.strip(), text) for c in clauses))
+        found: list[ScoreClause] = []
+        preds = tuple(_parse_clause(c.strip(), text, found) for c in clauses)
+        return cls(text=text, predicates=preds, score_clauses=tuple(found))
 
     def matches(self, rec: EpisodeRecord) -> bool:
         return all(p(rec) for p in self.predicates)
 
-    def filter(self, records: Iterable[EpisodeRecord]) -> list[EpisodeRecord]:
+    def filter(self, records: Iterable[EpisodeRecord], scores: Iterable[str] | None = None) -> list[EpisodeRecord]:
+        """The matching records. Score quantiles are taken over ``records``; ``scores`` names the
+        score columns that exist (default: those any record has) — a clause on another fails."""
+        if self.score_clauses:
+            records = list(records)
+            known = set(scores) if scores is not None else {k for r in records for k in r.scores}
+            for sc in self.score_clauses:
+                sc.bind(records, known)
         return [r for r in records if self.matches(r)]
 
     def __and__(self, other: Query) -> Query:
         text = " and ".join(t for t in (self.text, other.text) if t)
-        return Query(text=text, predicates=self.predicates + other.predicates)
+        return Query(text=text, predicates=self.predicates + other.predicates,
+                     score_clauses=self.score_clauses + other.score_clauses)
 
 
 def as_query(q: str | Query | None) -> Query:
@@ -82,11 +98,11 @@ def _parse_tri(value: str, clause: str) -> bool | None:
     return _parse_bool(value, clause)
 
 
-def _parse_clause(clause: str, full: str) -> Predicate:
+def _parse_clause(clause: str, full: str, found: list[ScoreClause] | None = None) -> Predicate:
     if not clause:
         raise QueryError(f"query '{full}': empty clause")
     if clause.startswith("not "):
-        inner = _parse_clause(clause[4:].strip(), full)
+        inner = _parse_clause(clause[4:].strip(), full, found)
         return lambda r: not inner(r)
     if clause.startswith("tag:"):
         pattern = clause[4:]
@@ -125,6 +141,11 @@ def _parse_clause(clause: str, full: str) -> Predicate:
     for op in _OPS:
         if op in clause:
             fld, _, value = (s.strip() for s in clause.partition(op))
+            if fld.startswith("score."):
+                sc = ScoreClause(fld, op, value, clause)
+                if found is not None:
+                    found.append(sc)
+                return sc
             return _compare(fld, op, value, clause)
     raise QueryError(
         f"query clause '{clause}': expected FIELD OP VALUE, tag:NAME or split:NAME=PART"
@@ -161,3 +182,52 @@ def _compare(fld: str, op: str, value: str, clause: str) -> Predicate:
         return lambda r: fnmatch.fnmatchcase(getattr(r, attr) or "", value) != neg
     known = sorted(_NUM_FIELDS | _TRI_FIELDS | _BOOL_FIELDS | set(_STR_FIELDS))
     raise QueryError(f"query clause '{clause}': unknown field '{fld}' (known: {', '.join(known)})")
+
+
+class ScoreClause:
+    """``score.NAME OP VALUE``: VALUE a number, ``qNN`` (resolved by :meth:`bind` over the
+    records being filtered) or ``none`` (unscored)."""
+
+    def __init__(self, name: str, op: str, value: str, clause: str) -> None:
+        self.name, self.op, self.clause = name, op, clause
+        self.unscored = value.lower() in ("none", "unknown", "nan")
+        self.quantile: float | None = None
+        self.value: float | None = None
+        m = re.fullmatch(r"q(\d+(?:\.\d+)?)", value)
+        if self.unscored:
+            if op not in ("=", "!="):
+                raise QueryError(f"query clause '{clause}': 'none' works with = and != only")
+        elif m:
+            self.quantile = float(m.group(1))
+            if not 0 <= self.quantile <= 100:
+                raise QueryError(f"query clause '{clause}': quantile q{m.group(1)} outside q0..q100")
+        else:
+            try:
+                self.value = float(value)
+            except ValueError:
+                raise QueryError(f"query clause '{clause}': '{name}' needs a number, a quantile like q25, "
+                                 f"or none; got '{value}'") from None
+        self._fn: Callable[[float, float], bool] = {
+            "=": lambda a, b: a == b, "!=": lambda a, b: a != b, "<": lambda a, b: a < b,
+            "<=": lambda a, b: a <= b, ">": lambda a, b: a > b, ">=": lambda a, b: a >= b,
+        }[op]
+
+    def bind(self, records: list[EpisodeRecord], known: set[str]) -> None:
+        if self.name not in known:
+            have = ", ".join(sorted(known)) or "none"
+            raise QueryError(f"query clause '{self.clause}': no score '{self.name}' in this store (scores: {have}; "
+                             f"compute one with ldp-data score)")
+        if self.quantile is not None:
+            import numpy as np
+
+            vals = [r.scores[self.name] for r in records if self.name in r.scores]
+            self.value = float(np.quantile(vals, self.quantile / 100)) if vals else float("nan")
+
+    def __call__(self, rec: EpisodeRecord) -> bool:
+        v = rec.scores.get(self.name)
+        if self.unscored:
+            return (v is None) != (self.op == "!=")
+        if self.value is None:
+            raise QueryError(f"query clause '{self.clause}': a quantile needs the whole table; "
+                             f"use Query.filter (or Store.episodes), not matches")
+        return v is not None and self._fn(v, self.value)

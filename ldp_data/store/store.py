@@ -40,6 +40,7 @@ from ldp_data.errors import (
 )
 from ldp_data.models import SCHEMA_VERSION, CommitState, EpisodeRecord, ProvenanceRecord, StoreInfo, StreamSpec
 from ldp_data.store._direct import DirectAppender, DirectReader, supported
+from ldp_data.store._extra import SCORE_PREFIX, column_attrs, drop_column, is_extra, write_column
 from ldp_data.store._lock import WriterLock
 from ldp_data.store._table import FLUSH_EVERY, Table, create_columns
 from ldp_data.store.query import Query, as_query
@@ -317,7 +318,7 @@ class Store:
         return self._root[f"data/{stream}"]
 
     def episodes(self, query: str | Query | None = None) -> list[EpisodeRecord]:
-        return as_query(query).filter(self.table.records())
+        return as_query(query).filter(self.table.records(), scores=self.score_names)
 
     def episode(self, ep_id: int) -> EpisodeRecord:
         if not 0 <= ep_id < self.n_episodes:
@@ -618,6 +619,36 @@ class Store:
         attrs.pop("pending_update", None)
         meta.attrs.clear()
         meta.attrs.update(attrs)
+        info = self.info.model_copy(deep=True)
+        info.commit.revision += 1
+        self._commit(info)
+
+    # -- derived columns (score.*, trim.*): replaced whole by the command that derives them ------
+    @property
+    def score_names(self) -> list[str]:
+        """The episode-table score columns, e.g. ``['score.idle', 'score.idle.head', ...]``."""
+        return sorted(k for k in self.table.extra if k.startswith(SCORE_PREFIX))
+
+    def column_info(self, name: str) -> dict[str, Any]:
+        """What a derived column records about itself (method, options, provenance index, ...)."""
+        return column_attrs(self._root["meta/episodes"], name)
+
+    def write_columns(self, columns: dict[str, np.ndarray | None], attrs: dict[str, dict[str, Any]] | None = None) -> None:
+        """Replace derived episode-table columns (``score.*``, ``trim.head``/``trim.tail``), one
+        value per committed episode; ``None`` drops a column. Use inside :meth:`operation`."""
+        self._check_writable()
+        group = self._root["meta/episodes"]
+        for name, values in columns.items():
+            if not is_extra(name):
+                raise StoreError(f"{self.path}: '{name}' is not a derived column (score.<name>, trim.head, trim.tail)")
+            if values is not None and len(values) != self.n_episodes:
+                raise StoreError(f"{self.path}: column '{name}': {len(values)} values for {self.n_episodes} episodes")
+        for name, values in columns.items():
+            if values is None:
+                drop_column(group, name)
+            else:
+                write_column(group, name, values, (attrs or {}).get(name, {}))
+            self.table.set_extra(name, values)
         info = self.info.model_copy(deep=True)
         info.commit.revision += 1
         self._commit(info)

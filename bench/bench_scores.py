@@ -1,0 +1,146 @@
+"""Ground truth for the episode scores: scripted Lift rollouts with graded defects.
+
+    python bench/bench_scores.py generate OUT_DIR [--per-level 20] [--levels 5]
+    python bench/bench_scores.py evaluate OUT_DIR [--json FILE]
+
+``generate`` writes two state-only stores (no cameras) with the scripted Lift expert
+(``--policy scripted-noisy`` with only the action noise, or only the pauses, switched on):
+
+* ``noise.zarr`` — action-noise std 0, 0.1, 0.2, 0.3, 0.45 (level 0..4), ``--per-level``
+  attempts each, every attempt kept (successes and failures), tag ``level:K``;
+* ``pause.zarr`` — no noise; idle head of 0/5/10/20/30 steps plus random pauses (chance per
+  step 0/0.01/0.02/0.03/0.05, 8 steps each), tag ``level:K``.
+
+``evaluate`` scores both stores with every method and prints, per store and score, Spearman's
+rank correlation with the level (the sign says which way the score moves; a quality score should
+fall as the level rises, i.e. rho < 0) and the accuracy of a threshold separating the cleanest
+level from the two worst (the best single threshold, and the median split of those episodes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+NOISE = [0.0, 0.1, 0.2, 0.3, 0.45]
+PAUSE = [(0, 0.0), (5, 0.01), (10, 0.02), (20, 0.03), (30, 0.05)]
+PAUSE_STEPS = 8
+HORIZON = 200
+
+
+def generate(out: Path, per_level: int, levels: int) -> None:
+    from ldp_data.sim.experts import Perturbation
+    from ldp_data.sim.rollout import RolloutOptions, run_rollouts
+    from ldp_data.store import Store
+
+    out.mkdir(parents=True, exist_ok=True)
+    for name, perts in (
+        ("noise", [Perturbation(action_noise_std=s) for s in NOISE[:levels]]),
+        ("pause", [Perturbation(idle_head=h, pause_prob=p, pause_steps=PAUSE_STEPS) for h, p in PAUSE[:levels]]),
+    ):
+        path = out / f"{name}.zarr"
+        t0 = time.perf_counter()
+        with Store.open_or_create(path, command="rollout") as st:
+            for level, pert in enumerate(perts):
+                opts = RolloutOptions(env="Lift", policy="scripted-noisy", episodes=per_level, horizon=HORIZON,
+                                      seed=1000 * (level + 1) + (0 if name == "noise" else 500), keep="all",
+                                      perturbation=pert, tags=(f"level:{level}", f"gt:{name}"))
+                s = run_rollouts(opts, store=st)
+                print(f"{name} level {level}: {s.attempts} attempts, {s.successes} succeeded, {s.steps} steps, "
+                      f"{s.seconds:.0f} s", flush=True)
+            print(f"{path.name}: {st.n_episodes} episodes, {st.n_steps} steps in {time.perf_counter() - t0:.0f} s",
+                  flush=True)
+
+
+def _levels(st) -> dict[int, int]:
+    out = {}
+    for r in st.episodes():
+        lv = [t for t in r.tags if t.startswith("level:")]
+        if lv:
+            out[r.id] = int(lv[0].split(":")[1])
+    return out
+
+
+def separation(values, labels) -> tuple[float, float]:
+    """(best-threshold accuracy, median-split accuracy) of telling label 0 (clean) from 1 (bad)
+    with a single threshold on ``values`` (either direction for the best; the direction of the
+    class means for the median split)."""
+    import numpy as np
+
+    v = np.asarray(values, dtype=float)
+    y = np.asarray(labels, dtype=int)
+    best = 0.0
+    for t in np.unique(v):
+        acc = float(((v > t) == (y == 0)).mean())
+        best = max(best, acc, 1 - acc)
+    med = float(np.median(v))
+    clean_high = v[y == 0].mean() >= v[y == 1].mean()
+    pred_clean = v > med if clean_high else v <= med
+    return best, float((pred_clean == (y == 0)).mean())
+
+
+def evaluate(out: Path, json_path: Path | None) -> None:
+    import numpy as np
+    from scipy.stats import spearmanr
+
+    from ldp_data.scores import METHODS, score_store
+    from ldp_data.store import Store
+
+    results = []
+    for name in ("noise", "pause"):
+        path = out / f"{name}.zarr"
+        for method in METHODS:
+            t0 = time.perf_counter()
+            with Store.open(path, mode="a", command="score") as st:
+                try:
+                    res = score_store(st, method)
+                except Exception as exc:  # report a method that cannot run here, do not hide it
+                    print(f"{name} {method}: {type(exc).__name__}: {exc}")
+                    continue
+            dt = time.perf_counter() - t0
+            with Store.open(path) as st:
+                levels = _levels(st)
+                recs = st.episodes()
+                cols = sorted({k for r in recs for k in r.scores if k.startswith(f"score.{method}")})
+                for col in cols:
+                    ids = [r.id for r in recs if r.id in levels and np.isfinite(r.scores.get(col, np.nan))]
+                    v = np.array([st.episode(i).scores[col] for i in ids])
+                    lv = np.array([levels[i] for i in ids])
+                    rho = float(spearmanr(v, lv).statistic) if len(set(v.tolist())) > 1 else float("nan")
+                    top = max(lv)
+                    sel = (lv == 0) | (lv >= top - 1)
+                    best, med = separation(v[sel], (lv[sel] >= top - 1).astype(int))
+                    row = {"store": name, "score": col, "episodes": len(ids), "spearman_vs_level": round(rho, 3),
+                           "sep_best_threshold": round(best, 3), "sep_median_split": round(med, 3),
+                           "seconds": round(dt, 1), "scored": res.scored}
+                    results.append(row)
+                    print(f"{name:5} {col:32} n={len(ids):3}  rho={rho:+.3f}  clean-vs-worst2: best {best:.3f}, "
+                          f"median {med:.3f}   ({dt:.1f} s)", flush=True)
+    if json_path:
+        json_path.write_text(json.dumps(results, indent=2))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=["generate", "evaluate"])
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--per-level", type=int, default=20)
+    ap.add_argument("--levels", type=int, default=5)
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    if a.what == "generate":
+        generate(a.out, a.per_level, a.levels)
+    else:
+        evaluate(a.out, a.json)
+
+
+if __name__ == "__main__":
+    main()
