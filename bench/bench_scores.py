@@ -11,10 +11,11 @@
 * ``pause.zarr`` — no noise; idle head of 0/5/10/20/30 steps plus random pauses (chance per
   step 0/0.01/0.02/0.03/0.05, 8 steps each), tag ``level:K``.
 
-``evaluate`` scores both stores with every method and prints, per store and score, Spearman's
-rank correlation with the level (the sign says which way the score moves; a quality score should
-fall as the level rises, i.e. rho < 0) and the accuracy of a threshold separating the cleanest
-level from the two worst (the best single threshold, and the median split of those episodes).
+``evaluate`` scores both stores with every method and prints, per store and score column,
+Spearman's rank correlation with the level (a quality score, higher = better, should fall as
+the level rises: rho < 0) and how well it separates the cleanest level from the two worst
+(AUC; the accuracy of calling the highest-scored n_clean episodes clean; the best single
+threshold's accuracy, which is fitted on the same episodes and so optimistic).
 """
 
 from __future__ import annotations
@@ -69,22 +70,30 @@ def _levels(st) -> dict[int, int]:
     return out
 
 
-def separation(values, labels) -> tuple[float, float]:
-    """(best-threshold accuracy, median-split accuracy) of telling label 0 (clean) from 1 (bad)
-    with a single threshold on ``values`` (either direction for the best; the direction of the
-    class means for the median split)."""
+def separation(values, labels) -> tuple[float, float, float]:
+    """How well ``values`` tell label 0 (the cleanest level) from 1 (the two worst):
+    ``(auc, split_acc, best_acc)``. ``auc``: chance that a clean episode scores above a bad one
+    (0.5 = no separation; below 0.5 = the score runs the other way). ``split_acc``: call the
+    ``n_clean`` highest-scored episodes clean (no threshold fitted). ``best_acc``: the best
+    single threshold either way (fitted on these same episodes: optimistic)."""
     import numpy as np
+    from scipy.stats import rankdata
 
     v = np.asarray(values, dtype=float)
     y = np.asarray(labels, dtype=int)
+    clean = y == 0
+    n1, n0 = int(clean.sum()), int((~clean).sum())
+    r = rankdata(v)
+    auc = float((r[clean].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+    order = np.argsort(-v, kind="stable")
+    pred = np.zeros(len(v), dtype=bool)
+    pred[order[:n1]] = True
+    split = float((pred == clean).mean())
     best = 0.0
     for t in np.unique(v):
-        acc = float(((v > t) == (y == 0)).mean())
+        acc = float(((v > t) == clean).mean())
         best = max(best, acc, 1 - acc)
-    med = float(np.median(v))
-    clean_high = v[y == 0].mean() >= v[y == 1].mean()
-    pred_clean = v > med if clean_high else v <= med
-    return best, float((pred_clean == (y == 0)).mean())
+    return auc, split, best
 
 
 def evaluate(out: Path, json_path: Path | None) -> None:
@@ -117,13 +126,14 @@ def evaluate(out: Path, json_path: Path | None) -> None:
                     rho = float(spearmanr(v, lv).statistic) if len(set(v.tolist())) > 1 else float("nan")
                     top = max(lv)
                     sel = (lv == 0) | (lv >= top - 1)
-                    best, med = separation(v[sel], (lv[sel] >= top - 1).astype(int))
+                    auc, split, best = separation(v[sel], (lv[sel] >= top - 1).astype(int))
                     row = {"store": name, "score": col, "episodes": len(ids), "spearman_vs_level": round(rho, 3),
-                           "sep_best_threshold": round(best, 3), "sep_median_split": round(med, 3),
-                           "seconds": round(dt, 1), "scored": res.scored}
+                           "auc_clean_vs_worst2": round(auc, 3), "acc_split": round(split, 3),
+                           "acc_best_threshold": round(best, 3), "seconds": round(dt, 1), "scored": res.scored,
+                           "stats": res.stats}
                     results.append(row)
-                    print(f"{name:5} {col:32} n={len(ids):3}  rho={rho:+.3f}  clean-vs-worst2: best {best:.3f}, "
-                          f"median {med:.3f}   ({dt:.1f} s)", flush=True)
+                    print(f"{name:5} {col:30} n={len(ids):3}  rho {rho:+.3f}  clean vs worst two: AUC {auc:.3f}, "
+                          f"split acc {split:.3f}, best-threshold acc {best:.3f}   ({dt:.1f} s)", flush=True)
     if json_path:
         json_path.write_text(json.dumps(results, indent=2))
 

@@ -84,6 +84,23 @@ def action_stats(store: Store, recs: list[EpisodeRecord]) -> dict[str, Any] | No
             "mean": mean.tolist(), "std": std.tolist()}
 
 
+def score_summary(store: Store, recs: list[EpisodeRecord]) -> dict[str, Any]:
+    """Per score column: how many of ``recs`` are scored, the quantiles, and the median by role."""
+    out: dict[str, Any] = {}
+    for name in store.score_names:
+        vals = np.array([r.scores[name] for r in recs if name in r.scores])
+        by_role: dict[str, list[float]] = defaultdict(list)
+        for r in recs:
+            if name in r.scores:
+                by_role[role(r)].append(r.scores[name])
+        q = np.quantile(vals, [0, 0.25, 0.5, 0.75, 1]).tolist() if len(vals) else [None] * 5
+        out[name] = {"scored": int(len(vals)), "unscored": len(recs) - int(len(vals)),
+                     **dict(zip(("min", "q25", "median", "q75", "max"), q, strict=True)),
+                     "median_by_role": {k: float(np.median(v)) for k, v in sorted(by_role.items())},
+                     "method": store.column_info(name).get("method")}
+    return out
+
+
 def summarize(store: Store, query: str | Query | None = None) -> dict[str, Any]:
     q = as_query(query)
     recs = store.episodes(q)
@@ -141,6 +158,8 @@ def summarize(store: Store, query: str | Query | None = None) -> dict[str, Any]:
         "quality": dict(sorted(quality.items())),
         "success": dict(sorted(success.items())),
         "stripped_episodes": sum(r.actions_stripped for r in recs),
+        "trimmed_episodes": sum(bool(r.trim_head or r.trim_tail) for r in recs),
+        "scores": score_summary(store, recs),
         "provenance_records": len(store.provenance()),
     }
 
@@ -199,5 +218,19 @@ def render_summary(summary: dict[str, Any]) -> None:
         con.print("tags: " + ", ".join(f"{k} ({v})" for k, v in summary["tags"].items()))
     if summary["quality"]:
         con.print("quality: " + ", ".join(f"{k} ({v})" for k, v in summary["quality"].items()))
+    if summary.get("scores"):
+        t = Table(title="scores (higher = better for each method's main column)")
+        for c in ("score", "scored", "min", "q25", "median", "q75", "max", "median by role"):
+            t.add_column(c, no_wrap=c == "score")
+
+        def g(v: float | None) -> str:
+            return "" if v is None else f"{v:.4g}"
+
+        for name, sc in summary["scores"].items():
+            t.add_row(name, str(sc["scored"]), *(g(sc[k]) for k in ("min", "q25", "median", "q75", "max")),
+                      ", ".join(f"{k} {v:.3g}" for k, v in sc["median_by_role"].items()))
+        con.print(t)
+    if summary.get("trimmed_episodes"):
+        con.print(f"trimmed (idle head/tail hidden): {summary['trimmed_episodes']} episodes")
     con.print("success: " + ", ".join(f"{k} ({v})" for k, v in summary["success"].items())
               + f"   stripped: {summary['stripped_episodes']}   provenance records: {summary['provenance_records']}")

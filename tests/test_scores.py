@@ -122,6 +122,7 @@ def test_half_written_column_reads_as_absent(noisy: Path) -> None:
         assert all("score.idle" not in r.scores for r in st.episodes())
 
 
+@pytest.mark.slow
 def test_success_classifier_cross_validates_and_scores_unknown(tmp_path: Path) -> None:
     path = tmp_path / "cls.zarr"
     with Store.create(path) as st, st.operation("t", {}):
@@ -130,7 +131,7 @@ def test_success_classifier_cross_validates_and_scores_unknown(tmp_path: Path) -
             st.append_episode(reach_episode(i, success=ok if i < 20 else None, target_side=1.0 if ok else -1.0,
                                             length=20))
     with Store.open(path, mode="a") as st:
-        res = score_store(st, "success-classifier", options=ScoreOptions(folds=4, epochs=60))
+        res = score_store(st, "success-classifier", options=ScoreOptions(folds=4, epochs=40))
         assert res.stats["cv_accuracy"] >= 0.8 and res.stats["unknown_success_scored"] == 4
         recs = st.episodes()
         assert [r.scores["score.success-classifier.cv"] for r in recs] == [1.0] * 20 + [0.0] * 4
@@ -165,6 +166,7 @@ def test_mi_needs_actions(tmp_path: Path, noisy: Path) -> None:
         assert score_store(st, "smoothness").scored == 24  # motion scores need no actions
 
 
+@pytest.mark.slow
 def test_score_cli_json_and_one_line_errors(noisy: Path, tmp_path: Path) -> None:
     out = run_cli("score", str(noisy), "--method", "idle", "--json", check=True)
     d = json.loads(out.stdout)

@@ -16,6 +16,7 @@ import numpy as np
 from ldp_data import __version__
 from ldp_data.errors import ConfigError, StoreError
 from ldp_data.report import figures as F
+from ldp_data.report import score_section
 from ldp_data.report.config import ReportConfig
 from ldp_data.report.scan import ROLE_COLORS, ROLES, Progress, SideScan, shared_edges
 from ldp_data.store import Store
@@ -124,6 +125,9 @@ def build_report(
             s.pass2(edges, progress, done, total)
             done += s.total_steps
         sides_num = [s.numbers() for s in sides]
+        score_nums = [score_section.numbers(s, cfg.bins // 2) for s in sides]
+        for d, sc in zip(sides_num, score_nums, strict=True):
+            d["scores"] = sc
         figs: list[tuple[str, str, Any]] = []  # (file stem, section, figure)
 
         def add(stem: str, section: str, fig: Any) -> None:
@@ -145,6 +149,8 @@ def build_report(
         add("brightness", "images", F.brightness(sides))
         for key in dict.fromkeys(k for s in sides for k in s.latents):
             add("latent_" + key.replace("/", "_"), "images", F.latent_pca(sides, key))
+        add("scores", "scores", score_section.histograms(sides, score_nums))
+        add("scores_lowest", "scores", score_section.lowest_frames(sides, score_nums))
     finally:
         for st in stores:
             st.close()
@@ -325,11 +331,26 @@ def _side_html(s: dict[str, Any], section: str) -> str:
             parts.append(f"<p>{_e(k)}: {v['dim']} values per step"
                          + (f"; the 2 components shown explain {ex[0]:.0%} + {ex[1]:.0%} of the variance" if ex else "")
                          + "</p>")
+    elif section == "scores":
+        sc = s.get("scores") or {}
+        if not sc:
+            parts.append("<p class='muted'>No scores: compute some with <code>ldp-data score STORE --method "
+                         "smoothness | idle | mi | success-classifier</code>.</p>")
+        for name, v in sc.items():
+            parts.append(f"<h3>{_e(name)} ({v['scored']} scored; higher = better)</h3>")
+            if v["by_role"]:
+                parts.append(_table(["role", "episodes", "q25", "median", "q75"],
+                                    [[_role(k), r["episodes"], _fmt(r["q25"]), _fmt(r["median"]), _fmt(r["q75"])]
+                                     for k, r in v["by_role"].items()], {1, 2, 3, 4}))
+            if v["lowest"]:
+                parts.append("<p class='muted'>lowest-scored</p>" + _table(
+                    ["episode", "role", "source key", "score"],
+                    [[x["id"], _role(x["role"]), _e(x["key"]), _fmt(x["value"])] for x in v["lowest"]], {0, 3}))
     return "".join(parts)
 
 
 SECTIONS = [("composition", "1. Composition"), ("coverage", "2. State-space coverage"), ("actions", "3. Actions"),
-            ("episodes", "4. Episodes"), ("images", "5. Images and latents")]
+            ("episodes", "4. Episodes"), ("images", "5. Images and latents"), ("scores", "6. Scores")]
 
 
 def render_html(numbers: dict[str, Any], figs: list[tuple[str, str]], embedded: dict[str, str]) -> str:
