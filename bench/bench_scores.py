@@ -2,6 +2,8 @@
 
     python bench/bench_scores.py generate OUT_DIR [--per-level 20] [--levels 5]
     python bench/bench_scores.py evaluate OUT_DIR [--json FILE]
+    python bench/bench_scores.py mh OUT_DIR [--demos 30]
+    python bench/bench_scores.py scale OUT_DIR [--episodes 250,1000]
 
 ``generate`` writes two state-only stores (no cameras) with the scripted Lift expert
 (``--policy scripted-noisy`` with only the action noise, or only the pauses, switched on):
@@ -85,7 +87,8 @@ def separation(values, labels) -> tuple[float, float, float]:
     n1, n0 = int(clean.sum()), int((~clean).sum())
     r = rankdata(v)
     auc = float((r[clean].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
-    order = np.argsort(-v, kind="stable")
+    tie = np.random.default_rng(0).random(len(v))  # ties in random order, not in episode (= level) order
+    order = np.lexsort((tie, -v))
     pred = np.zeros(len(v), dtype=bool)
     pred[order[:n1]] = True
     split = float((pred == clean).mean())
@@ -138,18 +141,91 @@ def evaluate(out: Path, json_path: Path | None) -> None:
         json_path.write_text(json.dumps(results, indent=2))
 
 
+def mh(out: Path, demos: int) -> None:
+    """The quickstart's MH-style store (better / okay / worse operators), every method scored, and
+    the agreement of each score with the operator label (Spearman with worse=0 < okay=1 < better=2)."""
+    import subprocess
+
+    import numpy as np
+    from scipy.stats import spearmanr
+
+    from ldp_data.scores import METHODS, PARTS, score_store
+    from ldp_data.store import Store
+
+    work = out / "quickstart"
+    subprocess.run([sys.executable, "-m", "ldp_data", "quickstart", str(work), "--demos", str(demos), "--json"],
+                   check=True, capture_output=True, cwd=ROOT)
+    path = work / "store.zarr"
+    rank = {"worse": 0, "okay": 1, "better": 2}
+    for method in METHODS:
+        with Store.open(path, mode="a", command="score") as st:
+            try:
+                res = score_store(st, method)
+            except Exception as exc:
+                print(f"mh {method}: {type(exc).__name__}: {exc}")
+                continue
+            col = PARTS[method][0]
+            recs = [r for r in st.episodes() if r.quality in rank and col in r.scores]
+            v = np.array([r.scores[col] for r in recs])
+            q = np.array([rank[r.quality] for r in recs])
+            rho = float(spearmanr(v, q).statistic) if len(set(v.tolist())) > 1 else float("nan")
+            med = {k: round(float(np.median(v[q == i])), 4) for k, i in rank.items() if (q == i).any()}
+            extra = {k: res.stats[k] for k in ("cv_accuracy", "cv_auc") if k in res.stats}
+            print(f"mh {col:26} n={len(recs)}  Spearman with operator rank {rho:+.3f}  medians {med} {extra}",
+                  flush=True)
+
+
+def scale(out: Path, sizes: list[int]) -> None:
+    """Time ``ldp-data score`` (a fresh process per run) on synthetic state-only stores of each
+    size and report the process's peak RSS: the time should grow with the store, memory not."""
+    import subprocess
+
+    from ldp_data.testing.reach import write_reach_store
+
+    levels = [{"noise": 0.0}, {"noise": 0.3, "pauses": 2}, {"noise": 0.6, "head": 10}, {"noise": 1.0, "tail": 10}]
+    probe = ("import resource, sys\n"
+             "from ldp_data.cli import main\n"
+             "sys.argv = ['ldp-data'] + sys.argv[1:]\n"
+             "try:\n    main()\n"
+             "finally:\n    print('maxrss_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n")
+    for n in sizes:
+        path = out / f"reach_{n}.zarr"
+        if not path.exists():
+            t0 = time.perf_counter()
+            write_reach_store(path, levels, n // len(levels), length=150)
+            print(f"built {path.name} in {time.perf_counter() - t0:.0f} s", flush=True)
+        for method in ("smoothness", "idle", "mi", "success-classifier"):
+            t0 = time.perf_counter()
+            proc = subprocess.run([sys.executable, "-c", probe, "score", str(path), "--method", method, "--json"],
+                                  capture_output=True, text=True, cwd=ROOT)
+            wall = time.perf_counter() - t0
+            rss = [ln.split()[1] for ln in proc.stderr.splitlines() if ln.startswith("maxrss_kb")]
+            if proc.returncode:
+                print(f"{n} episodes {method}: failed: {proc.stderr.strip().splitlines()[-2:]}")
+                continue
+            d = json.loads(proc.stdout)
+            print(f"{n:5} episodes  {method:18} {wall:6.1f} s wall (scoring {d['seconds']:.1f} s)  "
+                  f"peak RSS {int(rss[0]) / 1024:.0f} MB  scored {d['scored']}", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["generate", "evaluate"])
+    ap.add_argument("what", choices=["generate", "evaluate", "mh", "scale"])
     ap.add_argument("out", type=Path)
     ap.add_argument("--per-level", type=int, default=20)
     ap.add_argument("--levels", type=int, default=5)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--demos", type=int, default=30)
+    ap.add_argument("--episodes", default="250,1000")
     a = ap.parse_args()
     if a.what == "generate":
         generate(a.out, a.per_level, a.levels)
-    else:
+    elif a.what == "evaluate":
         evaluate(a.out, a.json)
+    elif a.what == "mh":
+        mh(a.out, a.demos)
+    else:
+        scale(a.out, [int(x) for x in a.episodes.split(",")])
 
 
 if __name__ == "__main__":
