@@ -182,7 +182,8 @@ def scale(out: Path, sizes: list[int]) -> None:
 
     from ldp_data.testing.reach import write_reach_store
 
-    levels = [{"noise": 0.0}, {"noise": 0.3, "pauses": 2}, {"noise": 0.6, "head": 10}, {"noise": 1.0, "tail": 10}]
+    levels = [{"noise": 0.0}, {"noise": 0.3, "pauses": 2}, {"noise": 0.6, "head": 10},
+              {"noise": 1.0, "tail": 10, "success": False}]
     probe = ("import resource, sys\n"
              "from ldp_data.cli import main\n"
              "sys.argv = ['ldp-data'] + sys.argv[1:]\n"
@@ -194,6 +195,10 @@ def scale(out: Path, sizes: list[int]) -> None:
             t0 = time.perf_counter()
             write_reach_store(path, levels, n // len(levels), length=150)
             print(f"built {path.name} in {time.perf_counter() - t0:.0f} s", flush=True)
+        from ldp_data.store import Store
+
+        with Store.open(path) as st:
+            print(f"{path.name}: {st.n_episodes} episodes, {st.n_steps} steps", flush=True)
         for method in ("smoothness", "idle", "mi", "success-classifier"):
             t0 = time.perf_counter()
             proc = subprocess.run([sys.executable, "-c", probe, "score", str(path), "--method", method, "--json"],
