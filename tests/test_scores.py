@@ -182,3 +182,25 @@ def test_score_cli_json_and_one_line_errors(noisy: Path, tmp_path: Path) -> None
     assert_one_line_error(run_cli("trim", str(noisy)), "exactly one of --idle or --undo")
     dry = json.loads(run_cli("trim", str(noisy), "--idle", "--dry-run", "--json", check=True).stdout)
     assert dry["dry_run"] and dry["matched"] == 24
+
+
+def test_scores_in_inspect_and_report(noisy: Path, tmp_path: Path) -> None:
+    from ldp_data.inspect import summarize
+    from ldp_data.report import build_report
+
+    with Store.open(noisy, mode="a") as st:
+        score_store(st, "smoothness")
+        trim_idle(st, "tag:level:0")
+        s = summarize(st)
+    sm = s["scores"]["score.smoothness"]
+    assert sm["scored"] == 24 and sm["method"] == "smoothness" and sm["min"] <= sm["median"] <= sm["max"]
+    assert set(sm["median_by_role"]) == {"expert"}
+    res = build_report(noisy, tmp_path / "rep")
+    sc = res.numbers["sides"][0]["scores"]
+    assert list(sc) == ["score.smoothness"]
+    low = sc["score.smoothness"]["lowest"]
+    assert len(low) == 5 and low == sorted(low, key=lambda x: x["value"])
+    with Store.open(noisy) as st:
+        assert low[0]["value"] == min(r.scores["score.smoothness"] for r in st.episodes())
+    assert (tmp_path / "rep" / "scores.png").exists()
+    assert "6. Scores" in res.html.read_text()

@@ -33,7 +33,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         reference: Annotated[int, typer.Option("--reference", help="mi: reference rows (bounds memory and time).")] = 20000,
         max_steps: Annotated[int, typer.Option("--max-steps", help="mi: rows scored per episode, evenly spaced (0: all).")] = 50,
         folds: Annotated[int, typer.Option("--folds", help="success-classifier: cross-validation folds.")] = 5,
-        epochs: Annotated[int, typer.Option("--epochs", help="success-classifier: training epochs.")] = 100,
+        epochs: Annotated[int, typer.Option("--epochs", help="success-classifier: training epochs.")] = 60,
         seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
         drop: Annotated[bool, typer.Option("--drop", help="Remove the method's score columns instead.")] = False,
         dry_run: Annotated[bool, typer.Option("--dry-run", help="Compute and print; write nothing.")] = False,

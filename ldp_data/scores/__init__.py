@@ -57,8 +57,8 @@ class ScoreOptions:
     reference: int = 20000  # mi: reference rows (memory bound)
     max_steps: int = 50  # mi: rows scored per episode, evenly spaced (0: all)
     folds: int = 5  # classifier: cross-validation folds (by episode)
-    epochs: int = 100  # classifier
-    max_rows: int = 50000  # classifier: training rows (memory bound)
+    epochs: int = 60  # classifier
+    max_rows: int = 20000  # classifier: training rows (memory and time bound)
     seed: int = 0
 
     def check(self) -> None:

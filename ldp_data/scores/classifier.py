@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def train_mlp(x: np.ndarray, y: np.ndarray, *, hidden: int = 64, epochs: int = 100, seed: int = 0,
+def train_mlp(x: np.ndarray, y: np.ndarray, *, hidden: int = 64, epochs: int = 60, seed: int = 0,
               weight_decay: float = 1e-3) -> object:
     import torch
 
