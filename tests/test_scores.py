@@ -73,11 +73,13 @@ def test_idle_head_tail_exact_and_trim_is_a_reversible_view(tmp_path: Path) -> N
         e0 = st.episode(0)
         assert e0.terminal_obs == (e0.trim_tail == 0) and e0.length == lengths[0] - e0.trim_tail
         assert trim_idle(st).changed == []  # measured on the whole episode: idempotent
+        st.append_episode(reach_episode(9, head=4))  # appended in the same session
+        assert trim_idle(st, "id=4").changed == [4] and st.episode(4).trim_head == 4
     with Store.open(path, mode="a") as st:  # persisted
         assert st.episode(3).trim_head == 12
         assert st.provenance()[-1].command == "trim"
         assert trim_idle(st, undo=True).changed
-        assert [r.length for r in st.episodes()] == lengths
+        assert [r.length for r in st.episodes()][:4] == lengths
         np.testing.assert_array_equal(st.read_episode(3)["action"], raw[3]["action"])
         assert "trim.head" not in st.table.extra  # nothing trimmed: the columns are gone
 
@@ -111,6 +113,14 @@ def test_score_columns_persist_replace_and_query(noisy: Path) -> None:
     with Store.open(noisy) as st:
         assert len(st.episodes("score.smoothness=none")) == 19
         assert len([p for p in st.provenance() if p.command == "score"]) == 2
+    with Store.open(noisy, mode="a") as st:  # a rolled-back episode takes its score with it
+        snap = st.snapshot()
+        st.append_episode(reach_episode(100, noise=0.3))
+        score_store(st, "smoothness")
+        assert "score.smoothness" in st.episode(25).scores
+        st.rollback(snap)
+        st.append_episode(reach_episode(101, noise=0.6))
+        assert "score.smoothness" not in st.episode(25).scores
 
 
 def test_half_written_column_reads_as_absent(noisy: Path) -> None:

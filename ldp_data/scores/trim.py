@@ -39,6 +39,16 @@ class TrimResult:
                 "skipped": id_ranges(self.skipped), "key": self.key, "dry_run": self.dry_run}
 
 
+def _column(store: Store, name: str, n: int) -> np.ndarray:
+    """The current trims, one per committed episode (episodes appended since read 0)."""
+    col = np.zeros(n, dtype=np.int64)
+    old = store.table.extra.get(name)
+    if old is not None:
+        m = min(n, len(old))
+        col[:m] = old[:m]
+    return col
+
+
 def trim_idle(store: Store, where: str | Query | None = None, *, undo: bool = False, key: str | None = None,
               idle_threshold: float = 0.05, dry_run: bool = False, progress: C.Progress | None = None) -> TrimResult:
     q = as_query(where)
@@ -46,8 +56,7 @@ def trim_idle(store: Store, where: str | Query | None = None, *, undo: bool = Fa
     if not recs:
         raise QueryError(f"{store.path}: trim: the query '{q.text}' selects no episodes")
     n = store.n_episodes
-    head = store.table.extra.get("trim.head", np.zeros(n, np.int64)).copy()
-    tail = store.table.extra.get("trim.tail", np.zeros(n, np.int64)).copy()
+    head, tail = _column(store, "trim.head", n), _column(store, "trim.tail", n)
     before = int(sum(head[r.id] + tail[r.id] for r in recs))
     changed: list[int] = []
     skipped: list[int] = []
