@@ -214,3 +214,15 @@ def test_scores_in_inspect_and_report(noisy: Path, tmp_path: Path) -> None:
         assert low[0]["value"] == min(r.scores["score.smoothness"] for r in st.episodes())
     assert (tmp_path / "rep" / "scores.png").exists()
     assert "6. Scores" in res.html.read_text()
+
+
+def test_mi_on_a_latent_stream(noisy: Path) -> None:
+    with Store.open(noisy, mode="a") as st:
+        with pytest.raises(ConfigError, match="no latent streams"):
+            score_store(st, "mi", options=ScoreOptions(embedding="latent"))
+        blocks = [(r.start, st.read_episode(r.id, streams=["obs/goal_rel"])["obs/goal_rel"]) for r in st.episodes()]
+        st.write_derived_stream("latent/test", [3], "float32", {"test": "goal_rel copy"}, blocks)
+        res = score_store(st, "mi", options=ScoreOptions(embedding="latent"))
+        assert res.stats["state_keys"] == ["latent/test"] and res.scored == 24
+        v = np.array([r.scores["score.mi"] for r in st.episodes()])
+        assert spearmanr(v, _levels(st)).statistic < -0.5

@@ -106,7 +106,7 @@ def _smoothness_idle(store: Store, recs: list[EpisodeRecord], method: str, o: Sc
     for rec, data in C.iter_episodes(store, recs, streams, progress):
         x = np.asarray(data[key], dtype=np.float64).reshape(rec.length, -1)[:, cols]
         ok = np.isfinite(x).all(axis=1)
-        if key not in rec.streams or ok.sum() < 2:
+        if not C.has_stream(store, rec, key) or ok.sum() < 2:
             continue
         x = x[ok]
         v = motion.speed(x, 1.0 / fs)
@@ -131,7 +131,7 @@ def _state_action(store: Store, recs: list[EpisodeRecord], o: ScoreOptions, with
     keys = C.state_keys(store, o.embedding, o.state_keys)
     streams = keys + (["action"] if with_actions else [])
     for rec, data in C.iter_episodes(store, recs, streams, progress):
-        if any(k not in rec.streams for k in keys):
+        if not all(C.has_stream(store, rec, k) for k in keys):
             yield rec, None, None
             continue
         s = C.features(data, keys)

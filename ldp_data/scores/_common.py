@@ -86,6 +86,13 @@ def need_actions(store: Store, recs: list[EpisodeRecord], method: str) -> list[E
     return with_actions
 
 
+def has_stream(store: Store, rec: EpisodeRecord, key: str) -> bool:
+    """The episode has ``key``: listed in its streams, or a derived stream (latents cover every
+    step; their missing rows are NaN and dropped as such)."""
+    spec = store.stream_specs.get(key)
+    return key in rec.streams or (spec is not None and spec.derived_from is not None)
+
+
 def features(data: dict[str, np.ndarray], keys: Sequence[str]) -> np.ndarray:
     """Per-step state rows: the named streams flattened and concatenated, float64."""
     parts = [np.asarray(data[k], dtype=np.float64).reshape(len(data[k]), -1) for k in keys]
