@@ -30,7 +30,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         pca: Annotated[int, typer.Option("--pca", help="mi/classifier: principal components of the z-scored state (0: off).")] = 8,
         k: Annotated[int, typer.Option("--k", help="mi: neighbours of the KSG estimator.")] = 5,
         action_horizon: Annotated[int, typer.Option("--action-horizon", help="mi: actions per sample (a chunk).")] = 1,
-        reference: Annotated[int, typer.Option("--reference", help="mi: reference rows (bounds memory and time).")] = 20000,
+        reference: Annotated[int, typer.Option("--reference", help="mi: reference rows (bounds memory and time).")] = 10000,
         max_steps: Annotated[int, typer.Option("--max-steps", help="mi: rows scored per episode, evenly spaced (0: all).")] = 50,
         folds: Annotated[int, typer.Option("--folds", help="success-classifier: cross-validation folds.")] = 5,
         epochs: Annotated[int, typer.Option("--epochs", help="success-classifier: training epochs.")] = 60,

@@ -54,7 +54,7 @@ class ScoreOptions:
     pca: int = 8  # mi / classifier: project the z-scored state on this many principal components (0: off)
     k: int = 5  # mi: neighbours
     action_horizon: int = 1  # mi: actions per sample (an action chunk)
-    reference: int = 20000  # mi: reference rows (memory bound)
+    reference: int = 10000  # mi: reference rows (bounds memory and time)
     max_steps: int = 50  # mi: rows scored per episode, evenly spaced (0: all)
     folds: int = 5  # classifier: cross-validation folds (by episode)
     epochs: int = 60  # classifier
