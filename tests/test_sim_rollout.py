@@ -83,6 +83,20 @@ def test_noisy_expert_fails_on_some_seeds() -> None:
     assert failed.length == 121  # ran to the horizon
 
 
+def test_idle_head_and_pauses_stand_still_and_are_scored() -> None:
+    from ldp_data.scores import motion
+
+    plain = _attempts(env="Lift", policy="scripted", episodes=1, horizon=150, seed=3)[0]
+    slow = _attempts(env="Lift", policy="scripted", episodes=1, horizon=150, seed=3,
+                     perturbation=Perturbation(idle_head=12, pause_prob=0.05, pause_steps=6))[0]
+    assert plain.success and slow.success and slow.length > plain.length + 12
+    a = slow.episode.streams["action"]
+    assert (a[:12, :6] == 0).all() and not (a[12, :6] == 0).all()
+    v = motion.speed(slow.episode.streams["obs/robot0_eef_pos"].astype(float), 0.05)
+    head, _ = motion.runs_at_ends(motion.idle_mask(v, None, 0.05), len(v) + 1)
+    assert 12 <= head <= 14  # the controller takes a step or two to get going
+
+
 def test_runs_are_reproducible_per_seed() -> None:
     a = _attempts(env="Lift", policy="scripted-noisy", episodes=2, horizon=30, seed=5,
                   perturbation=Perturbation.noisy_default())
