@@ -12,7 +12,7 @@ from scipy.stats import spearmanr
 
 from ldp_data.curation import LabelChange, label
 from ldp_data.errors import ConfigError, QueryError
-from ldp_data.scores import ScoreOptions, score_store, select
+from ldp_data.scores import ScoreOptions, label_optimal_from_score, score_store, select
 from ldp_data.scores.trim import trim_idle
 from ldp_data.store import Store
 from ldp_data.testing.reach import reach_episode, write_reach_store
@@ -166,6 +166,10 @@ def test_study_hook_select(noisy: Path) -> None:
             select(st, "mi", "top-half")
         with pytest.raises(ConfigError, match="score rule"):
             select(st, "smoothness", "best")
+        out = label_optimal_from_score(st, "smoothness.jerk", "top-half")
+        assert out["optimal"] == sorted(best[:12]) and out["changed"] == 12  # all were optimal
+        assert [r.id for r in st.episodes("optimal=true")] == sorted(best[:12])
+        assert st.provenance()[-1].command == "label"  # the first label changed nothing: no record
 
 
 def test_mi_needs_actions(tmp_path: Path, noisy: Path) -> None:

@@ -15,7 +15,8 @@ and provenance index. Every method's main column is oriented **higher = better**
 | ``score.success-classifier`` | mean P(success) of the episode's states (Demo-SCORE-style) |
 | ``score.success-classifier.cv`` | 1 where that value is out-of-fold (success known), 0 where not |
 
-:func:`select` is the hook a study uses to derive an optimal set from a score.
+:func:`select` is the hook a study uses to derive an optimal set from a score;
+:func:`label_optimal_from_score` writes such a set into the ``optimal`` flags.
 """
 
 from __future__ import annotations
@@ -343,6 +344,26 @@ def select(store: Store, score: str, rule: str = "top-half", where: str | Query 
     thr = threshold(m.group(2), vals, rule)
     ops = {"<": np.less, "<=": np.less_equal, ">": np.greater, ">=": np.greater_equal, "=": np.equal, "==": np.equal}
     return sorted(ids[ops[m.group(1)](vals, thr)].tolist())
+
+
+def label_optimal_from_score(store: Store, score: str, rule: str = "top-half", where: str | Query | None = None,
+                             *, dry_run: bool = False) -> dict[str, Any]:
+    """Set ``optimal`` from a score: true for the episodes :func:`select` picks, false for the
+    other scored episodes ``where`` selects (unscored ones keep their flag), through ``label``
+    (recorded in the provenance log when it changes something). Returns ``{"optimal": ids, "suboptimal": ids, ...}``."""
+    from ldp_data.curation import LabelChange, label
+
+    chosen = set(select(store, score, rule, where))
+    col = score if score.startswith("score.") else f"score.{score}"
+    base = as_query(where)
+    others = {r.id for r in store.episodes(base) if col in r.scores} - chosen
+    text = f"{col} {rule}" + (f" within ({base.text})" if base.text else "")
+    res_t = label(store, Query(text=text, predicates=(lambda r: r.id in chosen,)), LabelChange(optimal=True),
+                  dry_run=dry_run)
+    res_f = label(store, Query(text=f"not ({text})", predicates=(lambda r: r.id in others,)),
+                  LabelChange(optimal=False), dry_run=dry_run)
+    return {"optimal": sorted(chosen), "suboptimal": sorted(others), "changed": res_t.changed + res_f.changed,
+            "dry_run": dry_run}
 
 
 def threshold(text: str, values: np.ndarray, clause: str) -> float:
