@@ -350,7 +350,8 @@ def label_optimal_from_score(store: Store, score: str, rule: str = "top-half", w
                              *, dry_run: bool = False) -> dict[str, Any]:
     """Set ``optimal`` from a score: true for the episodes :func:`select` picks, false for the
     other scored episodes ``where`` selects (unscored ones keep their flag), through ``label``
-    (recorded in the provenance log when it changes something). Returns ``{"optimal": ids, "suboptimal": ids, ...}``."""
+    (recorded in the provenance log when it changes something).
+    Returns ``{"optimal": ids, "suboptimal": ids, "changed": n, "dry_run": ...}``."""
     from ldp_data.curation import LabelChange, label
 
     chosen = set(select(store, score, rule, where))

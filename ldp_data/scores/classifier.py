@@ -45,7 +45,8 @@ def predict(net: object, x: np.ndarray) -> np.ndarray:
     import torch
 
     with torch.no_grad():
-        return torch.sigmoid(net(torch.as_tensor(x, dtype=torch.float32)).squeeze(1)).numpy().astype(np.float64)  # type: ignore[operator]
+        logits = net(torch.as_tensor(x, dtype=torch.float32)).squeeze(1)  # type: ignore[operator]
+        return torch.sigmoid(logits).numpy().astype(np.float64)
 
 
 def auc(scores: np.ndarray, labels: np.ndarray) -> float:

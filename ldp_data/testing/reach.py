@@ -2,8 +2,9 @@
 
 A point "end effector" is driven towards a random target by a saturating P-controller through
 delta-position actions until it arrives (or ``length`` actions); ``noise`` adds Gaussian noise to
-every action (a shaky operator: the path jitters and the action is less predictable from the state), ``head`` / ``tail`` add still steps before the
-start and after the end, and ``pauses`` adds still stretches inside. Streams follow the robosuite
+every action (a shaky operator: the path jitters and the action is less predictable from the
+state), ``head`` / ``tail`` add still steps before the start and after the end, and ``pauses``
+adds still stretches inside. Streams follow the robosuite
 names (``obs/robot0_eef_pos``, ``obs/object`` = the target, ``obs/goal_rel`` = target − position,
 ``action`` = 3 deltas + gripper).
 """
