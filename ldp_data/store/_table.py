@@ -19,8 +19,8 @@ import numpy as np
 import zarr
 
 from ldp_data.models import EpisodeRecord
-from ldp_data.store._text import TextColumn, create_text_column, read_concurrently
 from ldp_data.store import _extra
+from ldp_data.store._text import TextColumn, create_text_column, read_concurrently
 
 ROW_CHUNK = 1024
 BIG_COLUMNS = {"attrs", "report"}  # large JSON values: written with each append, never pending
