@@ -177,12 +177,18 @@ class Table:
         self.n = max(self.n, i + 1)
         self._records = None
 
-    def write_column_values(self, name: str, ids: np.ndarray, values: list[Any]) -> None:
-        """Overwrite ``name`` at ``ids`` on disk and in memory (label / split)."""
-        arr = self.group[name]
+    def set_values(self, name: str, ids: np.ndarray, values: list[Any]) -> np.ndarray:
+        """Overwrite ``name`` at ``ids`` in memory only (a reader overlaying a pending journal)."""
         col = self.cols[name]
         for i, v in zip(ids.tolist(), values, strict=True):
             col[i] = _encode(name, v)
+        self._records = None
+        return col
+
+    def write_column_values(self, name: str, ids: np.ndarray, values: list[Any]) -> None:
+        """Overwrite ``name`` at ``ids`` on disk and in memory (label / split)."""
+        arr = self.group[name]
+        col = self.set_values(name, ids, values)
         # write whole touched chunks at once: one read-modify-write per chunk
         rows = chunk_rows(name)
         for c in sorted({i // rows for i in ids.tolist()}):

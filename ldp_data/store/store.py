@@ -125,6 +125,10 @@ class Store:
         self._readers: dict[str, DirectReader | None] = {}
         if writable:
             self._recover()
+        else:  # a writer killed mid-way through a label / split: show the journalled edit whole
+            pending = root["meta"].attrs.get("pending_update")
+            for col, (ids, vals) in (pending or {}).items():  # type: ignore[union-attr]
+                self.table.set_values(col, np.asarray(ids, dtype=np.int64), list(vals))
 
     # -- opening -------------------------------------------------------------------------
     @classmethod
