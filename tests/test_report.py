@@ -65,8 +65,9 @@ def write_known_store(path: Path) -> dict[str, int]:
 def known(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, int], dict]:
     root = tmp_path_factory.mktemp("report")
     ids = write_known_store(root / "store.zarr")
-    # the suboptimal episode's eef moves 0.016 while its camera stalls: 1.7 % of the eef span
-    res = build_report(root / "store.zarr", root / "out", config=ReportConfig(cells=5, frozen_motion=0.01))
+    # the suboptimal episode's eef moves 0.016 while its camera stalls: 80 % of that episode's own
+    # motion (0.02), 1.7 % of the store-wide eef span
+    res = build_report(root / "store.zarr", root / "out", config=ReportConfig(cells=5))  # default thresholds
     return root, ids, res.numbers
 
 
@@ -202,8 +203,7 @@ def test_only_action_free(tmp_path):
 
 def test_missing_configured_key(tmp_path, known):
     root, _, _ = known
-    res = build_report(root / "store.zarr", tmp_path / "out", config=ReportConfig(eef_key="obs/nope", joint_key=None,
-                                                                                        frozen_motion=0.01))
+    res = build_report(root / "store.zarr", tmp_path / "out", config=ReportConfig(eef_key="obs/nope", joint_key=None))
     side = res.numbers["sides"][0]
     assert any("eef stream 'obs/nope' is not in the store" in n for n in side["notes"])
     assert side["coverage"]["eef_key"] is None and "cells" not in side["coverage"]

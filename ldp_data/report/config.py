@@ -53,7 +53,7 @@ class ReportConfig(BaseModel):
     length_z: float = Field(5.0, gt=0, description="length outlier: |length - median| > z · 1.4826 · MAD")
     jump_factor: float = Field(10.0, gt=1, description="jump outlier: a step > factor × the 99th-percentile step")
     frozen_steps: int = Field(10, ge=2, description="frozen: this many identical consecutive frames ...")
-    frozen_motion: float = Field(0.05, ge=0, description="... while the position moves > this share of its span")
+    frozen_motion: float = Field(0.05, ge=0, description="... while the position moves > this share of its span in that episode")
     seed: int = 0
 
     def with_preset(self) -> ReportConfig:

@@ -332,27 +332,28 @@ class SideScan:
     def check_frozen(self) -> None:
         """Keep the runs of identical frames during which the robot moved (a stalled camera),
         not those where the scene was still (a robot at rest renders the same picture): the
-        position stream must move by more than ``frozen_motion`` of its overall span during the
-        run. Without a position stream every long run counts."""
+        position stream must move by more than ``frozen_motion`` of its span over the *episode*
+        during the run (the store-wide span measures how far apart episodes start, not how far a
+        robot moves in one). Without a position stream every long run counts."""
         pos_key = self.eef or self.joint
-        m = self.eef_m if pos_key == self.eef else self.joint_m
-        span = 0.0
-        if pos_key is not None and m is not None and m.n.any():
-            lo, hi = m.overall()
-            span = float(np.linalg.norm(hi - lo))
         for rec in self.recs:
             ev = self.evidence.get(rec.id)
             if ev is None:
                 continue
             ev.frozen = []
-            for cam, first, n in ev.frozen_runs:
-                if pos_key is None or pos_key not in rec.streams or span <= 0:
+            if not ev.frozen_runs:
+                continue
+            if pos_key is None or pos_key not in rec.streams:
+                for cam, first, n in ev.frozen_runs:
                     ev.frozen.append({"stream": cam, "first": first, "frames": n, "moved": None})
-                    continue
-                x = self.store.read_steps(rec.id, first, first + n, streams=[pos_key])[pos_key].reshape(n, -1)
-                x = (x[:, :3] if pos_key == self.eef else x).astype(np.float64)
-                moved = float(np.nanmax(np.linalg.norm(x - x[0], axis=1)))
-                if moved > self.cfg.frozen_motion * span:
+                continue
+            x = self.store.read_episode(rec.id, streams=[pos_key])[pos_key].reshape(rec.length, -1)
+            x = (x[:, :3] if pos_key == self.eef else x).astype(np.float64)
+            span = float(np.linalg.norm(np.nanmax(x, axis=0) - np.nanmin(x, axis=0))) if np.isfinite(x).any() else 0.0
+            for cam, first, n in ev.frozen_runs:
+                run = x[first : first + n]
+                moved = float(np.nanmax(np.linalg.norm(run - run[0], axis=1))) if np.isfinite(run).any() else 0.0
+                if span > 0 and moved > self.cfg.frozen_motion * span:
                     ev.frozen.append({"stream": cam, "first": first, "frames": n, "moved": moved})
 
     # -- pass 2 --------------------------------------------------------------------------
