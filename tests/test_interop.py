@@ -353,13 +353,35 @@ def test_lerobot_video_needs_pyav(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     assert not (tmp_path / "lr").exists()
 
 
+def assert_frames_match(got: np.ndarray, want: np.ndarray, *, channel_atol: float = 4.0, pixel_mae: float = 4.0) -> None:
+    """Lossy video frames against the originals: each frame's per-channel mean within
+    ``channel_atol`` levels and the mean absolute per-pixel error under ``pixel_mae``."""
+    got, want = got.astype(float), want.astype(float)
+    assert got.shape == want.shape, (got.shape, want.shape)
+    np.testing.assert_allclose(got.mean(axis=(1, 2)), want.mean(axis=(1, 2)), atol=channel_atol)
+    mae = np.abs(got - want).mean(axis=(1, 2, 3))
+    assert (mae < pixel_mae).all(), mae
+
+
+def assert_frames_match_and_check_is_sharp(got: np.ndarray, want: np.ndarray) -> None:
+    assert_frames_match(got, want)
+    for name, wrong in (("RGB/BGR swap", got[..., ::-1]), ("horizontal flip", got[:, :, ::-1]),
+                        ("vertical flip", got[:, ::-1]), ("transpose", got.transpose(0, 2, 1, 3))):
+        with pytest.raises(AssertionError):
+            assert_frames_match(wrong, want)
+            pytest.fail(f"a {name} would pass the video check")
+
+
 def _ramp_store(path: Path, lengths: list[int]) -> Path:
     """Smooth 64×64 frames whose brightness encodes (episode, frame): video-friendly and checkable."""
     yy, xx = np.mgrid[0:64, 0:64]
     with Store.open_or_create(path, command="t") as st, st.operation("t"):
         for e, n in enumerate(lengths):
             level = 40 + 6 * np.arange(n) + 50 * e
-            img = np.clip(level[:, None, None, None] + (xx + yy)[None, :, :, None] // 4 + np.array([0, 10, 20]), 0, 255)
+            # x and y ramps of different slopes and a distinct level per channel: a flip, a transpose
+            # or an RGB/BGR swap changes the picture far more than the codec does
+            ramp = xx // 2 + yy // 6
+            img = np.clip(level[:, None, None, None] + ramp[None, :, :, None] + np.array([0, 25, 50]), 0, 255)
             st.append_episode(Episode(
                 streams={"obs/front_image": img.astype(np.uint8), "action": np.full((n, 2), e, np.float32)},
                 source_kind="t", source_uri="t", source_key=str(e), optimal=True))
@@ -385,11 +407,9 @@ def test_lerobot_video_round_trip(tmp_path: Path, codec: str) -> None:
     ingest("lerobot", tmp_path / "lr", tmp_path / "back.zarr")
     a, b = Store.open(src), Store.open(tmp_path / "back.zarr")
     for ra, rb in zip(a.episodes(), b.episodes(), strict=True):
-        x = a.read_episode(ra.id)["obs/front_image"].astype(float)
-        y = b.read_episode(rb.id)["obs/front_image"].astype(float)
-        assert x.shape == y.shape
-        # lossy, but every frame is the right one: per-frame brightness within a few levels
-        np.testing.assert_allclose(y.mean(axis=(1, 2, 3)), x.mean(axis=(1, 2, 3)), atol=3)
+        # lossy, but every frame is the right one, the right way round, with its channels in order
+        assert_frames_match_and_check_is_sharp(b.read_episode(rb.id)["obs/front_image"],
+                                               a.read_episode(ra.id)["obs/front_image"])
         np.testing.assert_array_equal(a.read_episode(ra.id)["action"], b.read_episode(rb.id)["action"])
 
 
@@ -403,8 +423,8 @@ def test_lerobot_v21_with_videos_ingests(tmp_path: Path) -> None:
     (root / "meta/info.json").write_text(json.dumps(info))
     yy, xx = np.mgrid[0:64, 0:64]
     for e, n in enumerate([6, 8]):
-        frames = np.clip((30 + 20 * np.arange(n) + 40 * e)[:, None, None, None] + (xx + yy)[None, :, :, None] // 4
-                         + np.zeros(3, int), 0, 255).astype(np.uint8)
+        frames = np.clip((30 + 20 * np.arange(n) + 40 * e)[:, None, None, None] + (xx // 2 + yy // 6)[None, :, :, None]
+                         + np.array([0, 25, 50]), 0, 255).astype(np.uint8)
         truth["images"][e] = frames
         path = root / f"videos/chunk-000/observation.images.top/episode_{e:06d}.mp4"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -422,8 +442,7 @@ def test_lerobot_v21_with_videos_ingests(tmp_path: Path) -> None:
     ingest("lerobot", root, tmp_path / "s.zarr")
     st = Store.open(tmp_path / "s.zarr")
     for e, rec in enumerate(st.episodes()):
-        got = st.read_episode(rec.id)["obs/top_image"].astype(float)
-        np.testing.assert_allclose(got.mean(axis=(1, 2, 3)), truth["images"][e].mean(axis=(1, 2, 3)), atol=4)
+        assert_frames_match_and_check_is_sharp(st.read_episode(rec.id)["obs/top_image"], truth["images"][e])
         np.testing.assert_array_equal(st.read_episode(rec.id)["action"], truth["action"][e])
 
 
