@@ -83,6 +83,25 @@ def test_new_vae_invalidates_latents(tiny_store: Path, tmp_path: Path) -> None:
     train(_recipe(tiny_store, **{"train.seed": 6}), tmp_path / "b")
     second = Store.open(tiny_store).stream_specs[key].derived_from["vae_checkpoint"]
     assert first != second
+    # the latents themselves are the new VAE's (posterior means of every frame), not the old ones
+    from ldp_models.training.loop import load_checkpoint
+    from ldp_models.training.pipeline import build_vae_config
+    from ldp_models.vae import VAE
+
+    def encoder(run: Path) -> VAE:
+        vae = VAE(build_vae_config(_recipe(tiny_store)))
+        vae.load_state_dict(load_checkpoint(run / "vae" / "latest.pt")["model"])
+        return vae.eval()
+
+    st = Store.open(tiny_store)
+    ids = [r.id for r in st.episodes()][:3]
+    with torch.no_grad():
+        for i in ids:
+            frames = torch.from_numpy(st.read_episode(i, streams=["obs/agentview_image"])["obs/agentview_image"])
+            stored = st.read_episode(i, streams=[key])[key]
+            np.testing.assert_allclose(stored, encoder(tmp_path / "b").latent_vector(frames).numpy(),
+                                       rtol=1e-4, atol=1e-5)
+            assert not np.allclose(stored, encoder(tmp_path / "a").latent_vector(frames).numpy(), atol=1e-3)
 
 
 def test_cli_check_and_bad_recipe(tiny_store: Path, tmp_path: Path) -> None:
