@@ -162,16 +162,25 @@ def test_variants_with_the_same_vae_share_latents(tiny_store: Path, tmp_path: Pa
     assert len(Store.open(tiny_store).provenance()) == n  # no second "encode latents"
 
 
-@pytest.mark.sim
-@pytest.mark.slow
-def test_eval_in_robosuite_writes_failures_back(tiny_store: Path, tmp_path: Path) -> None:
-    """A trained tiny run drives real robosuite Lift; its failed episode lands in the store."""
-    from ldp_models.evaluation import evaluate
+@pytest.fixture(scope="module")
+def tiny_run(tiny_store: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A trained tiny LDP run (shared by the eval tests)."""
     from ldp_models.training.pipeline import train
 
     torch.set_num_threads(1)
-    run = tmp_path / "run"
+    run = tmp_path_factory.mktemp("run") / "run"
     train(_recipe(tiny_store), run)
+    return run
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_eval_in_robosuite_writes_failures_back(tiny_run: Path, tmp_path: Path) -> None:
+    """A trained tiny run drives real robosuite Lift; its failed episode lands in the store."""
+    from ldp_models.evaluation import evaluate
+
+    torch.set_num_threads(1)
+    run = tiny_run
     out = tmp_path / "evalstore.zarr"
     with Store.create(out) as st:
         res = evaluate(run, env="Lift", episodes=1, horizon=8, seed=3, store=st, keep="failures",
@@ -181,3 +190,32 @@ def test_eval_in_robosuite_writes_failures_back(tiny_store: Path, tmp_path: Path
     assert rec.optimal is False and rec.has_actions and rec.success is False and "eval" in rec.tags
     assert rec.length == 9 and any((tmp_path / "plans").glob("plan_*.png"))
     assert (run / "eval").is_dir()
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_eval_cli_with_workers_matches_one_process(tiny_run: Path, tmp_path: Path) -> None:
+    """``ldp-data eval --workers 2`` as a user runs it gives the same episodes, outcomes and stored
+    data as one process in-process (each episode's seed fixes its rollout)."""
+    from ldp_models.evaluation import evaluate
+
+    torch.set_num_threads(1)
+    with Store.create(tmp_path / "eval1.zarr") as st:
+        one = evaluate(tiny_run, env="Lift", episodes=2, horizon=3, seed=7, workers=1, store=st, keep="all").as_dict()
+    proc = run_cli("eval", str(tiny_run), "--env", "Lift", "--episodes", "2", "--horizon", "3", "--seed", "7",
+                   "--workers", "2", "--store", str(tmp_path / "eval2.zarr"), "--keep", "all", "--json", check=True)
+    two = json.loads(proc.stdout)
+    assert one["episodes"] == two["episodes"] == 2 and one["written_to_store"] == two["written_to_store"] == 2
+    assert one["per_episode"] == two["per_episode"] and [p["seed"] for p in two["per_episode"]] == [7, 8]
+    assert one["ci95"] == two["ci95"] and len(two["ci95"]) == 2
+    # the same episodes written back (the policy's float maths may differ in the last bits with
+    # the thread count, so streams are compared to a tolerance and hashes are not compared)
+    a, st = Store.open(tmp_path / "eval1.zarr"), Store.open(tmp_path / "eval2.zarr")
+    for ra, rb in zip(a.episodes(), st.episodes(), strict=True):
+        assert ra.model_dump(exclude={"content_hash"}) == rb.model_dump(exclude={"content_hash"})
+        xa, xb = a.read_episode(ra.id), st.read_episode(rb.id)
+        assert set(xa) == set(xb)
+        for k in xa:
+            np.testing.assert_allclose(xb[k].astype(float), xa[k].astype(float), atol=1e-4, err_msg=k)
+    assert st.n_episodes == 2 and all("eval" in r.tags and r.has_actions for r in st.episodes())
+    assert [r.command for r in st.provenance()] == ["eval"]
