@@ -447,6 +447,7 @@ def test_lerobot_v21_with_videos_ingests(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.lerobot
 def test_lerobot_dataset_loads_export(tmp_path: Path) -> None:
     """Optional: LeRobot's own loader opens the export (skipped unless lerobot imports here)."""
     try:
