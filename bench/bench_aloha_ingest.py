@@ -74,7 +74,10 @@ def main() -> None:
     ap.add_argument("--compress", action="store_true", help="real layout: JPEG rows, 2 cameras, effort")
     ap.add_argument("--keep-dir", type=Path, default=None, help="write the files here and keep them")
     ap.add_argument("--_child", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes that finish in seconds, so CI can check the script still runs (the figures mean nothing)")
     a = ap.parse_args()
+    if a.smoke:
+        a.episodes, a.length, a.height, a.width, a.image_size = 2, 12, 48, 64, 16
     if a._child:
         ingest_child(a._child[0], a._child[1], a.image_size)
         return

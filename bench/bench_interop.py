@@ -60,7 +60,10 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=64, help="camera height = width")
     ap.add_argument("--formats", default="hf,lerobot,dp-zarr")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes that finish in seconds, so CI can check the script still runs (the figures mean nothing)")
     args = ap.parse_args()
+    if args.smoke:
+        args.frames, args.length, args.size = 40, 10, 16
 
     from ldp_data.interop.common import ingest_with_splits
     from ldp_data.interop.dp_zarr import export_dp_zarr

@@ -53,20 +53,21 @@ def bench_train(size: str, args: argparse.Namespace) -> list[dict]:
     paper = size == "paper"
     repeats = args.paper_steps if paper else args.tiny_steps
     vae_batch = args.vae_paper_batch if paper else args.vae_tiny_batch
+    pb, ib = (8, 16) if args.smoke else (256, 2048)
     cases = {
         "planner": (
             lambda: LatentPlanner(PlannerConfig.preset(size)),
-            lambda: {"obs": torch.randn(256, 25), "future": torch.randn(256, 8, 25).clamp(-1, 1)},
-            256,
+            lambda: {"obs": torch.randn(pb, 25), "future": torch.randn(pb, 8, 25).clamp(-1, 1)},
+            pb,
         ),
         "idm": (
             lambda: InverseDynamics(IDMConfig.preset(size)),
             lambda: {
-                "s": torch.randn(2048, 25),
-                "s_next": torch.randn(2048, 25),
-                "action": torch.rand(2048, 7) * 2 - 1,
+                "s": torch.randn(ib, 25),
+                "s_next": torch.randn(ib, 25),
+                "action": torch.rand(ib, 7) * 2 - 1,
             },
-            2048,
+            ib,
         ),
         "vae": (
             lambda: VAE(VAEConfig.preset(size)),
@@ -112,7 +113,7 @@ def bench_latency(size: str, args: argparse.Namespace) -> list[dict]:
     planner = LatentPlanner(PlannerConfig.preset(size)).eval()
     idm = InverseDynamics(IDMConfig.preset(size)).eval()
     s0 = torch.rand(25) * 2 - 1
-    for sampler, steps in (("ddpm", 100), ("ddim", 10)):
+    for sampler, steps in (("ddim", 2),) if args.smoke else (("ddpm", 100), ("ddim", 10)):
         cfg = LDPPolicyConfig(
             planner_sampler=sampler, idm_sampler=sampler, planner_steps=steps, idm_steps=steps, seed=0
         )
@@ -162,7 +163,11 @@ def main() -> None:
     ap.add_argument("--vae-paper-batch", type=int, default=8)
     ap.add_argument("--latency-repeats", type=int, default=3)
     ap.add_argument("--json", type=Path, default=None, help="also write the rows to this file")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes that finish in seconds, so CI can check the script still runs (the figures mean nothing)")
     args = ap.parse_args()
+    if args.smoke:
+        args.sizes, args.tiny_steps, args.vae_tiny_batch, args.latency_repeats = ["tiny"], 1, 2, 1
+        args.threads = args.threads or 1  # threads fighting over a busy CPU make each step take seconds
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device cpu", flush=True)

@@ -46,7 +46,10 @@ def main() -> None:
     ap.add_argument("--store", type=str, default=None, help="store to (re)use; default: a temporary one")
     ap.add_argument("--compare", type=str, default=None, help="also time a --compare (e.g. 'optimal=false')")
     ap.add_argument("--child", nargs=2, metavar=("STORE", "OUT"), help=argparse.SUPPRESS)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes that finish in seconds, so CI can check the script still runs (the figures mean nothing)")
     args = ap.parse_args()
+    if args.smoke:
+        args.episodes, args.length, args.image_size = 6, 12, 16
     if args.child:
         child(*args.child, args.compare)
         return

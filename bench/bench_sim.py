@@ -25,7 +25,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-DEMO = ROOT.parent / "shared" / "data" / "robosuite_raw" / "lift_panda_demo.hdf5"
+DEMO = Path(os.environ.get("LDP_DATA_SHARED_DATA") or ROOT.parent / "shared" / "data") / "robosuite_raw" / "lift_panda_demo.hdf5"
 
 
 def bench_render(tmp: Path, size: int, demos: int) -> None:
@@ -74,13 +74,14 @@ def bench_rollout(size: int, steps: int) -> None:
         print(f"rollout Lift scripted  {label:18s} {att.length} steps in {wall:.2f} s -> {att.length / wall:.1f} steps/s")
 
 
-def bench_experts(n: int) -> None:
+def bench_experts(n: int, max_horizon: int | None = None) -> None:
     from ldp_data.sim.experts import Perturbation
     from ldp_data.sim.rollout import RolloutOptions, iter_attempts
 
     runs = [("Lift", "scripted", None, 150), ("Lift", "scripted-noisy", Perturbation.noisy_default(), 150),
             ("PickPlaceCan", "scripted", None, 400), ("NutAssemblySquare", "scripted", None, 400)]
     for env, policy, pert, horizon in runs:
+        horizon = min(horizon, max_horizon or horizon)
         t0 = time.perf_counter()
         atts = list(iter_attempts(RolloutOptions(env=env, policy=policy, episodes=n, horizon=horizon,
                                                  perturbation=pert)))
@@ -97,14 +98,17 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--experts", type=int, default=20)
     ap.add_argument("--skip-render", action="store_true")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes that finish in seconds, so CI can check the script still runs (the figures mean nothing)")
     a = ap.parse_args()
+    if a.smoke:
+        a.size, a.demos, a.steps, a.experts = 16, 1, 4, 1
     print(f"cpus: {os.cpu_count()}  MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
     if not a.skip_render:
         with tempfile.TemporaryDirectory() as d:
             bench_render(Path(d), a.size, a.demos)
     bench_rollout(a.size, a.steps)
     if a.experts:
-        bench_experts(a.experts)
+        bench_experts(a.experts, max_horizon=a.steps if a.smoke else None)
 
 
 if __name__ == "__main__":

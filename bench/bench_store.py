@@ -21,6 +21,7 @@ import os
 import resource
 import shutil
 import subprocess
+import tempfile
 import sys
 import time
 from pathlib import Path
@@ -147,7 +148,12 @@ def main() -> None:
     ap.add_argument("--chunks", type=int, nargs="+", default=[1, 8], help="frames per chunk to compare")
     ap.add_argument("--codecs", nargs="+", default=["zstd:3", "zstd:1", "none"])
     ap.add_argument("--reads", type=int, default=2000)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes that finish in seconds, so CI can check the script still runs (the figures mean nothing)")
     args = ap.parse_args()
+    global OUT
+    if args.smoke:  # and a scratch directory, not bench/out
+        args.steps, args.chunks, args.codecs, args.reads = [400], [1], ["zstd:3"], 20
+        OUT = Path(tempfile.mkdtemp(prefix="bench_store_"))
     OUT.mkdir(exist_ok=True)
     print(f"# ldp-data store benchmark: two 84x84 cameras, demos of {DEMO_LEN} steps, {os.cpu_count()} CPUs")
     results = []
@@ -185,6 +191,8 @@ def main() -> None:
         print(f"  ldp-data store {r['codec']:<11} {r['fpc']} f/chunk {rate:9.0f} steps/s  {rate / h5:5.2f}x h5py{vs}")
     for r in results:
         shutil.rmtree(r["store"], ignore_errors=True)
+    if args.smoke:
+        shutil.rmtree(OUT, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -141,7 +141,10 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=64, help="stored image size (square)")
     ap.add_argument("--keep", type=Path, default=None, help="keep the recording in this directory")
     ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes that finish in seconds, so CI can check the script still runs (the figures mean nothing)")
     a = ap.parse_args()
+    if a.smoke:
+        a.minutes, a.size = 0.02, 16
     if a.child:
         which, *rest = a.child
         res = run_floor(rest[0]) if which == "floor" else run_ingest(rest[0], int(rest[1]), rest[2])

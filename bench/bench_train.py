@@ -61,9 +61,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes that finish in seconds, so CI can check the script still runs (the figures mean nothing)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    secs = 1.0 if args.quick else 3.0
+    secs = 0.02 if args.smoke else 1.0 if args.quick else 3.0
     from ldp_data.samplers import FrameSampler, ObsLayout, TransitionSampler, WindowSampler, compute_stats
     from ldp_data.store import Store
     from ldp_models.idm import IDMConfig, InverseDynamics
@@ -72,25 +73,25 @@ def main() -> None:
 
     d = Path(tempfile.mkdtemp())
     try:
-        path = build_store(d, demos=20, length=150)
+        path = build_store(d, demos=4 if args.smoke else 20, length=20 if args.smoke else 150)
         st = Store.open(path)
         opt = [r.id for r in st.episodes("optimal=true")]
         sub = [r.id for r in st.episodes("optimal=false")]
         layout = ObsLayout("latent/agentview", ["obs/robot0_eef_pos", "obs/robot0_eef_quat", "obs/robot0_gripper_qpos"])
         stats = compute_stats(st, layout, opt, opt + sub)
         rng = np.random.default_rng(0)
-        frames = FrameSampler(str(path), opt + sub, "obs/agentview_image", batch_size=128)
-        windows = WindowSampler(str(path), opt, layout, stats, horizon=9, batch_size=256)
-        trans = TransitionSampler(str(path), opt, sub, layout, stats, batch_size=2048, optimal_fraction=0.5)
+        bs = {"vae": 4, "planner": 8, "idm": 16} if args.smoke else {"vae": 128, "planner": 256, "idm": 2048}
+        frames = FrameSampler(str(path), opt + sub, "obs/agentview_image", batch_size=bs["vae"])
+        windows = WindowSampler(str(path), opt, layout, stats, horizon=9, batch_size=bs["planner"])
+        trans = TransitionSampler(str(path), opt, sub, layout, stats, batch_size=bs["idm"], optimal_fraction=0.5)
         print(f"# data path vs model, {torch.get_num_threads()} torch thread(s); store of {st.n_steps} steps")
         samplers = {
-            "vae": ("VAE frames, batch 128", rate(lambda: frames.sample(rng), secs)),
-            "planner": ("planner windows, batch 256", rate(lambda: windows.sample(rng), secs)),
-            "idm": ("IDM transitions 50/50, batch 2048", rate(lambda: trans.sample(rng), secs)),
+            "vae": (f"VAE frames, batch {bs['vae']}", rate(lambda: frames.sample(rng), secs)),
+            "planner": (f"planner windows, batch {bs['planner']}", rate(lambda: windows.sample(rng), secs)),
+            "idm": (f"IDM transitions 50/50, batch {bs['idm']}", rate(lambda: trans.sample(rng), secs)),
         }
         for k, (label, r) in samplers.items():
-            bs = {"vae": 128, "planner": 256, "idm": 2048}[k]
-            print(f"sampler {label:<36} {r:8.1f} batches/s  {r * bs:10.0f} samples/s")
+            print(f"sampler {label:<36} {r:8.1f} batches/s  {r * bs[k]:10.0f} samples/s")
 
         def step_rate(model: torch.nn.Module, batch: dict, reps: float) -> float:
             o = torch.optim.Adam(model.parameters(), lr=1e-4)
@@ -102,16 +103,16 @@ def main() -> None:
                 o.step()
             return rate(one, reps)
 
-        for size in ("tiny", "paper"):
-            vae_bs = 128 if size == "tiny" else 8  # a paper-size VAE step at 128 takes minutes on a CPU
+        for size in ("tiny",) if args.smoke else ("tiny", "paper"):
+            vae_bs = bs["vae"] if size == "tiny" else 8  # a paper-size VAE step at 128 takes minutes on a CPU
             fb = FrameSampler(str(path), opt, "obs/agentview_image", batch_size=vae_bs).sample(rng)
             vae_rate = step_rate(VAE(VAEConfig.preset(size)), fb, secs)
             pl_rate = step_rate(LatentPlanner(PlannerConfig.preset(size)), windows.sample(rng), secs)
             idm_rate = step_rate(InverseDynamics(IDMConfig.preset(size)), trans.sample(rng), secs)
             for name, r, s_rate, note in (
-                ("VAE", vae_rate, samplers["vae"][1] * 128 / vae_bs, f"batch {vae_bs}"),
-                ("planner", pl_rate, samplers["planner"][1], "batch 256"),
-                ("IDM", idm_rate, samplers["idm"][1], "batch 2048"),
+                ("VAE", vae_rate, samplers["vae"][1] * bs["vae"] / vae_bs, f"batch {vae_bs}"),
+                ("planner", pl_rate, samplers["planner"][1], f"batch {bs['planner']}"),
+                ("IDM", idm_rate, samplers["idm"][1], f"batch {bs['idm']}"),
             ):
                 print(f"model {size:<5} {name:<8} {note:<10} {r:8.2f} steps/s   sampler is {s_rate / r:8.1f}x faster")
     finally:

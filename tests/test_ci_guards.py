@@ -61,3 +61,24 @@ def test_require_all_fails_a_module_level_importorskip(tmp_path: Path) -> None:
 
 def test_ci_sets_require_all() -> None:
     assert "LDP_DATA_REQUIRE_ALL=1" in (ROOT / ".ci" / "run").read_text()
+
+
+BENCHES = sorted(p.name for p in (ROOT / "bench").glob("bench_*.py"))
+
+
+def test_every_benchmark_has_a_smoke_size() -> None:
+    assert len(BENCHES) >= 9
+    for name in BENCHES:
+        assert '"--smoke"' in (ROOT / "bench" / name).read_text(), f"bench/{name} has no --smoke size"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", BENCHES)
+def test_benchmark_runs_at_smoke_size(name: str, tmp_path: Path) -> None:
+    """The script runs end to end at its --smoke size (its figures are not checked)."""
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / name), "--smoke"], capture_output=True, text=True,
+                          cwd=tmp_path, env=env, timeout=300)
+    assert proc.returncode == 0, f"bench/{name} --smoke failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
+    assert proc.stdout.strip(), f"bench/{name} --smoke printed nothing"
+    assert not list(tmp_path.iterdir()), "a benchmark left files in its working directory"
