@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 DEMO = Path(os.environ.get("LDP_DATA_SHARED_DATA") or ROOT.parent / "shared" / "data") / "robosuite_raw" / "lift_panda_demo.hdf5"
 
 
-def bench_render(tmp: Path, size: int, demos: int) -> None:
+def bench_render(tmp: Path, size: int, demos: int, steps: int | None = None) -> None:
     import h5py
 
     from ldp_data.sim.replay import RenderOptions, render_into_store
@@ -46,7 +46,7 @@ def bench_render(tmp: Path, size: int, demos: int) -> None:
             for name in ("states", "actions", "joint_torques"):
                 arr = g[name][()]
                 del g[name]
-                g[name] = arr[: arr.shape[0] - 10 * i]
+                g[name] = arr[: (steps + i if steps else arr.shape[0] - 10 * i)]
         files.append(f)
     opts = RenderOptions(cameras=["agentview"], image_size=(size, size))
     for workers in (1, 2):
@@ -105,7 +105,7 @@ def main() -> None:
     print(f"cpus: {os.cpu_count()}  MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
     if not a.skip_render:
         with tempfile.TemporaryDirectory() as d:
-            bench_render(Path(d), a.size, a.demos)
+            bench_render(Path(d), a.size, a.demos, steps=a.steps if a.smoke else None)
     bench_rollout(a.size, a.steps)
     if a.experts:
         bench_experts(a.experts, max_horizon=a.steps if a.smoke else None)

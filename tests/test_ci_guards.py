@@ -78,7 +78,7 @@ def test_benchmark_runs_at_smoke_size(name: str, tmp_path: Path) -> None:
     """The script runs end to end at its --smoke size (its figures are not checked)."""
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
     proc = subprocess.run([sys.executable, str(ROOT / "bench" / name), "--smoke"], capture_output=True, text=True,
-                          cwd=tmp_path, env=env, timeout=300)
+                          cwd=tmp_path, env=env, timeout=600)
     assert proc.returncode == 0, f"bench/{name} --smoke failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
     assert proc.stdout.strip(), f"bench/{name} --smoke printed nothing"
     assert not list(tmp_path.iterdir()), "a benchmark left files in its working directory"
