@@ -223,6 +223,14 @@ class Table:
         self.n = max(self.n, i + 1)
         self._records = None
 
+    def set_values(self, name: str, ids: np.ndarray, values: list[Any]) -> np.ndarray:
+        """Overwrite ``name`` at ``ids`` in memory only (a reader overlaying a pending journal)."""
+        col = self.cols[name]
+        for i, v in zip(ids.tolist(), values, strict=True):
+            col[i] = _encode(name, v)
+        self._records = None
+        return col
+
     def set_extra(self, name: str, values: np.ndarray | None) -> None:
         """After a derived column was written (or dropped, ``None``): reflect it in memory."""
         if values is None:
@@ -236,9 +244,7 @@ class Table:
         is at all times its old or its new value: text goes to fresh bytes before its offsets
         row is re-pointed; numeric rows are rewritten a whole chunk (one atomic file) at a time."""
         self._check_writable()
-        col = self.cols[name]
-        for i, v in zip(ids.tolist(), values, strict=True):
-            col[i] = _encode(name, v)
+        col = self.set_values(name, ids, values)
         if COLUMNS[name][0] == "str":
             byte_writes, offset_writes = self.text[name].put(ids, [str(col[i]) for i in ids.tolist()])
             for arr, sel, value in byte_writes + offset_writes:  # in this order
