@@ -17,7 +17,7 @@ SHARED_DATA = Path(os.environ.get("LDP_DATA_SHARED_DATA") or ROOT.parent / "shar
 # CI sets LDP_DATA_REQUIRE_ALL=1 (.ci/run): then a test that would skip because a declared
 # dependency, the shared data, Chromium or a video codec is missing FAILS instead, so a broken
 # install cannot turn tests into skips and stay green. Only these may still skip:
-MAY_SKIP_MARKERS = ("gpu", "lerobot")
+MAY_SKIP_MARKERS = ("gpu", "lerobot", "peer")
 
 
 def _require_all() -> bool:

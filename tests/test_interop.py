@@ -1016,6 +1016,7 @@ def _robomimic_importable() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.peer
 def test_robomimic_sequence_dataset_reads_export(make_robomimic, tmp_path: Path) -> None:  # noqa: ANN001
     """robomimic's own loader (benchmark environment only) reads the export: every sample of a
     10-step window, padding at the episode's end included, equals the store's data."""
