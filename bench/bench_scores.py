@@ -215,14 +215,23 @@ def scale(out: Path, sizes: list[int]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["generate", "evaluate", "mh", "scale"])
-    ap.add_argument("out", type=Path)
+    ap.add_argument("what", nargs="?", choices=["generate", "evaluate", "mh", "scale"])
+    ap.add_argument("out", type=Path, nargs="?")
+    ap.add_argument("--smoke", action="store_true", help="seconds: `scale` on a 20-episode store in a temp dir")
     ap.add_argument("--per-level", type=int, default=20)
     ap.add_argument("--levels", type=int, default=5)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--demos", type=int, default=30)
     ap.add_argument("--episodes", default="250,1000")
     a = ap.parse_args()
+    if a.smoke:
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="bench-scores-") as tmp:
+            scale(Path(tmp), [20])
+        return
+    if a.what is None or a.out is None:
+        ap.error("give WHAT and OUT (or --smoke)")
     if a.what == "generate":
         generate(a.out, a.per_level, a.levels)
     elif a.what == "evaluate":

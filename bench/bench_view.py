@@ -138,7 +138,10 @@ def main() -> None:
     ap.add_argument("--length", type=int, default=40)
     ap.add_argument("--image-size", type=int, default=84)
     ap.add_argument("--pages", type=int, default=10, help="episode pages opened for the first-frame figure")
+    ap.add_argument("--smoke", action="store_true", help="seconds: 20 short 32x32 episodes, 2 pages")
     args = ap.parse_args()
+    if args.smoke:
+        args.episodes, args.length, args.image_size, args.pages = 20, 10, 32, 2
 
     from playwright.sync_api import sync_playwright
 

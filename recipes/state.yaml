@@ -5,8 +5,10 @@
 #
 # Sizes chosen for a 2-core CPU (docs/training.md, "State-space recipes"): a 1-D U-Net planner of
 # ~1.1 M parameters ([32, 64, 128]) instead of the paper's 65.6 M, a 3-block IDM of width 256,
-# 2,000 joint steps at lr 1e-3 with a 100-step warm-up. Eval samples with DDIM-10 at eta 1,
-# the fastest sampler measured to match DDPM-100 (ldp-data study; docs/training.md).
+# 2,000 joint steps at lr 1e-3 with a 100-step warm-up. Eval samples with DDPM-100: in the Lift
+# state study DDIM-10 at eta 1 matched it for DP, LDP+Subopt and LDP+Action-Free+Subopt but fell
+# outside its 95 % interval for LDP and LDP+Action-Free, and eta 0 for all but LDP+Action-Free
+# (docs/training.md, "Samplers"). Pass --sampler ddim --eta 1 to eval for a 10x cheaper check.
 data:
   image_key: null
   proprio_keys: [obs/robot0_eef_pos, obs/robot0_eef_quat, obs/robot0_gripper_qpos, obs/object]
@@ -29,6 +31,6 @@ train:
   checkpoint_every: 500
 eval:
   episodes: 50
-  sampler: ddim
+  sampler: ddpm
   ddim_steps: 10
   ddim_eta: 1.0
