@@ -257,7 +257,7 @@ def resolve(recipe: Recipe, store: Store) -> ResolvedData:
     if "action" not in specs:
         raise ConfigError(f"recipe {name}: the store has no action stream: nothing can train the IDM")
 
-    vae = _select(store, recipe, recipe.vae, "vae")
+    vae = _select(store, recipe, recipe.vae, "vae") if recipe.data.image_key is not None else []  # state: no VAE
     planner_sel = recipe.planner
     if planner_sel.include_suboptimal:
         planner_sel = planner_sel.model_copy(update={"where": ""})

@@ -77,7 +77,7 @@ def test_state_recipe_trains_and_evaluates(lift_store: Path, tmp_path: Path) -> 
     assert r.data.image_key is None and "obs/object" in r.data.proprio_keys
     res = train(r, tmp_path / "run", device="cpu")
     assert not (tmp_path / "run" / "vae").exists()
-    assert res.counts == {"vae": 9, "planner": 6, "idm_optimal": 2, "idm_suboptimal": 3, "val": 1}
+    assert res.counts == {"vae": 0, "planner": 6, "idm_optimal": 2, "idm_suboptimal": 3, "val": 1}
     m = res.metrics
     for key in ("planner_forecast_mse", "planner_repeat_mse", "idm_action_mse"):
         assert m[key] == m[key] and m[key] >= 0  # finite
