@@ -26,7 +26,7 @@ def _batch(rng: np.random.Generator, b: int, n: int = 6, h: int = 8) -> dict[str
             "future": torch.tensor(future, dtype=torch.float32)}
 
 
-def _fit(full_res_skip: bool, steps: int = 300) -> dict[str, float]:
+def _fit(full_res_skip: bool, steps: int = 400) -> dict[str, float]:
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     planner = LatentPlanner(PlannerConfig.preset("tiny", obs_dim=12, horizon=8, down_dims=[32, 64, 128],
@@ -59,29 +59,22 @@ def test_narrow_planner_with_full_res_skip_beats_repeating_the_state() -> None:
     assert without["forecast"] > with_skip["forecast"], (without, with_skip)
 
 
-def test_residual_planner_keeps_still_dimensions_still() -> None:
-    """An object's orientation that stays put within a window but is +0.7 or -0.7 across windows
-    (a quaternion's sign): the residual planner diffuses the change, so it keeps it exactly."""
+def test_residual_planner_diffuses_the_change_from_the_current_state() -> None:
+    """``residual=True`` is the same network trained on ``future - obs`` and sampled as
+    ``obs + x``: with equal weights and noise the two parametrisations agree exactly."""
     torch.manual_seed(0)
-    rng = np.random.default_rng(0)
-
-    def batch(r: np.random.Generator, b: int) -> dict[str, torch.Tensor]:
-        d = _batch(r, b)
-        sign = torch.tensor(r.choice([-0.7, 0.7], size=(b, 1)), dtype=torch.float32)
-        d["obs"] = torch.cat([d["obs"], sign], 1)
-        d["future"] = torch.cat([d["future"], sign[:, None].expand(b, 8, 1)], 2)
-        return d
-
-    planner = LatentPlanner(PlannerConfig.preset("tiny", obs_dim=13, horizon=8, down_dims=[32, 64, 128],
-                                                 full_res_skip=True, residual=True))
-    opt = torch.optim.Adam(planner.parameters(), 1e-3)
-    for _ in range(150):
-        loss, _ = planner.compute_loss(batch(rng, 64))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    held = batch(np.random.default_rng(1), 128)
+    cfg = dict(obs_dim=12, horizon=8, down_dims=[32, 64, 128], full_res_skip=True)
+    plain = LatentPlanner(PlannerConfig.preset("tiny", **cfg))
+    resid = LatentPlanner(PlannerConfig.preset("tiny", residual=True, **cfg))
+    resid.load_state_dict(plain.state_dict())
+    b = _batch(np.random.default_rng(3), 16)
+    torch.manual_seed(1)
+    loss_r, _ = resid.compute_loss(b)
+    torch.manual_seed(1)
+    loss_p, _ = plain.compute_loss({"obs": b["obs"], "future": b["future"] - b["obs"][:, None]})
+    assert torch.equal(loss_r, loss_p)
     with torch.no_grad():
-        plan = planner.sample(held["obs"], sampler="ddpm", generator=torch.Generator().manual_seed(0))
-    still = float(((plan[..., -1] - held["future"][..., -1]) ** 2).mean())
-    assert still < 0.01, still  # a wrong sign would cost 1.96
+        xr = resid.sample(b["obs"], sampler="ddim", num_inference_steps=5, generator=torch.Generator().manual_seed(0))
+        xp = plain.sample(b["obs"], sampler="ddim", num_inference_steps=5, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(xr, xp + b["obs"][:, None], atol=1e-6)
+    assert not torch.allclose(xr, xp, atol=1e-3)  # the current state really is added back
