@@ -73,7 +73,9 @@ def test_populated_store_validates_against_schemas(tmp_path) -> None:
     assert {r["actions_stripped"] for r in recs} == {True, False} and any(r["splits"] for r in recs)
     for rec in recs:
         jsonschema.validate(rec, schema("episode-record"))
-    raw = [json.loads(s) for s in st._root["meta/provenance"][:] if s]
+    prov = st._root["meta/provenance"]  # a text group (docs/store-format.md): bytes + [start, stop) offsets
+    data, offsets = prov["bytes"][:].tobytes(), prov["offsets"][:]
+    raw = [json.loads(data[a:b].decode()) for a, b in offsets if b > a]
     assert [p["command"] for p in raw] == ["ingest test", "label", "split"]
     for p in raw:
         jsonschema.validate(p, schema("provenance-record"))
