@@ -20,9 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ldp_data._yamlfile import read_mapping, validate
 from ldp_data.errors import ConfigError
 from ldp_data.models import EpisodeRecord
 from ldp_data.store import Store
@@ -154,12 +154,7 @@ class Recipe(_Strict):
         raw = _load_raw(p, ())
         for key, value in (overrides or {}).items():
             _set_dotted(raw, key, value)
-        try:
-            recipe = cls.model_validate(raw)
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            loc = ".".join(str(x) for x in err["loc"]) or "(root)"
-            raise ConfigError(f"{p}: {loc}: {err['msg']}") from None
+        recipe = validate(cls, raw, p)
         if not Path(recipe.store).is_absolute() and "://" not in recipe.store:
             recipe.store = str((p.parent / recipe.store).resolve()) if (p.parent / recipe.store).exists() else recipe.store
         return recipe
@@ -168,14 +163,7 @@ class Recipe(_Strict):
 def _load_raw(p: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
     if p.resolve() in chain:
         raise ConfigError(f"{p}: extends itself through {' -> '.join(str(c) for c in chain)}")
-    try:
-        raw = yaml.safe_load(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such recipe") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{p}: not valid YAML: {str(exc).splitlines()[0]}") from None
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{p}: a recipe is a mapping of fields")
+    raw = read_mapping(p, "recipe")
     bases = raw.pop("extends", None)
     if bases is None:
         return raw

@@ -10,9 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ldp_data._yamlfile import read_mapping, validate
 from ldp_data.errors import ConfigError
 
 
@@ -119,20 +119,7 @@ class Study(_Strict):
     @classmethod
     def load(cls, path: str | Path) -> Study:
         p = Path(path)
-        try:
-            raw = yaml.safe_load(p.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: no such study file") from None
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{p}: not valid YAML: {str(exc).splitlines()[0]}") from None
-        if not isinstance(raw, dict):
-            raise ConfigError(f"{p}: a study file is a mapping of fields")
-        try:
-            study = cls.model_validate(raw)
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            loc = ".".join(str(x) for x in err["loc"]) or "(root)"
-            raise ConfigError(f"{p}: {loc}: {err['msg']}") from None
+        study = validate(cls, read_mapping(p, "study file"), p)
         base = p.parent
         study.store = _rel(base, study.store)
         for v in study.variants:
