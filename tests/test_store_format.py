@@ -192,8 +192,16 @@ def _facts(path: Path) -> dict[str, Any]:
 KEPT = ("n_episodes", "n_steps", "episode_ends", "records", "attrs", "reports", "stream_specs", "streams", "reads")
 
 
+# record fields added after format 1 was written, with the value an old episode must read as
+NEWER_FIELDS = {"scores": {}, "trim_head": 0, "trim_tail": 0}
+
+
 def assert_same_store(got: dict[str, Any], *, migrated: bool) -> None:
     for key in KEPT:
+        if key == "records":
+            assert [{k: v for k, v in r.items() if k not in NEWER_FIELDS} for r in got[key]] == EXPECTED[key], key
+            assert all(r.get(k, v) == v for r in got[key] for k, v in NEWER_FIELDS.items()), key
+            continue
         assert got[key] == EXPECTED[key], key
     if migrated:
         assert got["provenance"][:-1] == EXPECTED["provenance"]
