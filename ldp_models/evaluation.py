@@ -203,15 +203,11 @@ def evaluate(
     import os
     import time
 
-    import yaml
-
-    from ldp_data.recipes import Recipe
     from ldp_data.sim.rollout import RolloutOptions, iter_attempts
+    from ldp_models.training.pipeline import read_run_recipe
 
     run = run_dir_of(run_dir)
-    if not (run / "recipe.yaml").exists():
-        raise ConfigError(f"{run}: not a training run directory (no recipe.yaml)")
-    recipe = Recipe.model_validate(yaml.safe_load((run / "recipe.yaml").read_text()))
+    recipe = read_run_recipe(run)
     env_name = env or recipe.eval.env
     if not env_name:
         raise ConfigError(f"{run}: the recipe names no eval.env; pass --env")
@@ -348,20 +344,16 @@ def evaluate_batched(
     """
     import time
 
-    import yaml
-
-    from ldp_data.recipes import Recipe
     from ldp_data.sim.policy import check_chunk
     from ldp_data.sim.rollout import RolloutOptions, _episode
+    from ldp_models.training.pipeline import read_run_recipe
 
     run = run_dir_of(run_dir)
-    if not (run / "recipe.yaml").exists():
-        raise ConfigError(f"{run}: not a training run directory (no recipe.yaml)")
     if not seeds:
         raise ConfigError("evaluate: no episode seeds")
     if keep not in ("failures", "successes", "all"):
         raise ConfigError(f"--keep: expected failures, successes or all, got '{keep}'")
-    recipe = Recipe.model_validate(yaml.safe_load((run / "recipe.yaml").read_text()))
+    recipe = read_run_recipe(run)
     env_name = env or recipe.eval.env
     if not env_name:
         raise ConfigError(f"{run}: the recipe names no eval.env; pass --env")
@@ -371,11 +363,7 @@ def evaluate_batched(
     policy = policy_from_run(run)
     choice = sampler or SamplerChoice(recipe.eval.sampler, recipe.eval.ddim_steps, recipe.eval.ddim_eta)
     apply_sampler(policy, choice)
-    gen = torch.Generator().manual_seed(sample_seed)
-    if isinstance(policy, LDPRunPolicy):
-        policy.policy._seed, policy.policy._generator = sample_seed, gen
-    else:
-        policy._gen = gen
+    policy.seed(sample_seed)  # one sampling generator for the whole batched run
     spec, envs = _env_pool(env_name, cameras, recipe.data.image_size, min(parallel, len(seeds)))
     opts = RolloutOptions(env=env_name, policy=f"run:{run.name}", episodes=len(seeds), horizon=horizon,
                           keep=keep, cameras=cameras, image_size=recipe.data.image_size,  # type: ignore[arg-type]

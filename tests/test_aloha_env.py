@@ -157,7 +157,7 @@ def test_tiny_state_run_evaluates_in_the_aloha_env(tmp_path: Path) -> None:
     assert r.data.image_key is None and r.data.proprio_keys == ["obs/qpos"] and r.eval.env == "aloha-transfer-cube"
     run = tmp_path / "run"
     train(r, run, device="cpu")
-    proc = run_cli("eval", str(run), "--episodes", "2", "--horizon", "16", "--parallel", "2", "--ddim-steps", "2",
+    proc = run_cli("eval", str(run), "--episodes", "2", "--horizon", "16", "--parallel", "2", "--sampler", "ddim", "--ddim-steps", "2",
                    "--json", check=True)
     d = json.loads(proc.stdout)
     assert d["env"] == "aloha-transfer-cube" and d["episodes"] == 2

@@ -68,15 +68,9 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
                     if video or plans:
                         raise ConfigError("--video/--plans need the one-env-per-episode path: drop --parallel "
                                           "and the sampler options")
-                    import yaml
+                    from ldp_models.training.pipeline import read_run_recipe
 
-                    from ldp_data.recipes import Recipe
-
-                    rcp = Recipe.model_validate(yaml.safe_load((run_dir_of(run) / "recipe.yaml").read_text())) \
-                        if (run_dir_of(run) / "recipe.yaml").exists() else None
-                    if rcp is None:
-                        raise ConfigError(f"{run}: not a training run directory (no recipe.yaml)")
-                    ev = rcp.eval
+                    ev = read_run_recipe(run_dir_of(run)).eval
                     choice = SamplerChoice(sampler or ev.sampler, ddim_steps or ev.ddim_steps,
                                            ev.ddim_eta if eta is None else eta)
                     n = episodes or ev.episodes

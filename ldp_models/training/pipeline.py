@@ -337,12 +337,18 @@ def train(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None = 
     return RunResult(run_dir=run, counts=data.counts(), timings=timings, metrics=metrics)
 
 
+def read_run_recipe(run_dir: str | Path) -> Recipe:
+    """The resolved recipe a run directory was trained from."""
+    f = Path(run_dir) / "recipe.yaml"
+    if not f.exists():
+        raise ConfigError(f"{run_dir}: not a training run directory (no recipe.yaml)")
+    return Recipe.model_validate(yaml.safe_load(f.read_text()))
+
+
 def load_policy(run_dir: str | Path, device: str = "auto") -> tuple[LDPPolicy, Recipe, Stats]:
     """The trained LDP policy of a run directory (VAE, planner, IDM, normalisation)."""
     run = Path(run_dir)
-    if not (run / "recipe.yaml").exists():
-        raise ConfigError(f"{run}: not a finished training run (recipe.yaml is missing)")
-    recipe = Recipe.model_validate(yaml.safe_load((run / "recipe.yaml").read_text()))
+    recipe = read_run_recipe(run)
     needed = ("stats.json", "ldp/latest.pt") + (() if recipe.data.image_key is None else ("vae/latest.pt",))
     for f in needed:
         if not (run / f).exists():
@@ -431,7 +437,7 @@ def train_dp(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None
 
 def load_dp_policy(run_dir: str | Path, device: str = "auto") -> tuple[DiffusionPolicy, Recipe, Stats]:
     run = Path(run_dir)
-    recipe = Recipe.model_validate(yaml.safe_load((run / "recipe.yaml").read_text()))
+    recipe = read_run_recipe(run)
     stats = Stats.from_json(json.loads((run / "stats.json").read_text()))
     dev = pick_device(device)
     model = DiffusionPolicy(dp_config(recipe, len(stats.obs_min), len(stats.action_min)),

@@ -120,13 +120,9 @@ def aloha_env_spec(name: str = ENV_NAME, cameras: list[str] | None = None,
     """The spec for ``name`` (options after a colon) with ``cameras`` rendered at ``image_size``."""
     opts = parse_env_name(name) if ":" in name else {}
     opts.update(env_kwargs or {})
-    if isinstance(image_size, int):
-        hw = (image_size, image_size)
-    else:
-        hw = (int(image_size[0]), int(image_size[1]))
-    if min(hw) < 8 or max(hw) > 1024:
-        raise SimError(f"image size {hw[0]}x{hw[1]}: must be between 8 and 1024 pixels")
-    return AlohaEnvSpec(ENV_NAME, opts, list(cameras or []), hw)
+    from ldp_data.sim.env import _size  # the image-size rule every env shares
+
+    return AlohaEnvSpec(ENV_NAME, opts, list(cameras or []), _size(image_size))
 
 
 def box_pose_for_seed(generator_seed: int, seed: int) -> np.ndarray:
