@@ -41,8 +41,18 @@ class Selection(_Strict):
     parts: list[str] | None = None
 
 
+class ScoreLabels(_Strict):
+    """Label the IDM's episodes by a score instead of their ``optimal`` flag (``ldp-data score``)."""
+
+    score: str = Field(description="a score column (score.mi) or method (mi: its main column); higher is better")
+    rule: str = Field("top-half", description="top-half | bottom-half | top:N | top:P% | OP VALUE (>= q50)")
+
+
 class IdmSelection(Selection):
     where: str = "has_actions=true"
+    optimal_from: ScoreLabels | None = Field(
+        None, description="derive the optimal/suboptimal halves of the mix from a score within the IDM's "
+                          "selection (the flags are not read); every selected episode must be scored")
     optimal_fraction: float = Field(0.5, ge=0.0, le=1.0, description="share of optimal transitions per batch")
     mix: Literal["exact", "bernoulli"] = Field(
         "exact", description="exact: fixed count per batch; bernoulli: per-sample draw (the original code)")
@@ -217,6 +227,33 @@ def _select(store: Store, recipe: Recipe, sel: Selection, field: str) -> list[Ep
     return [r for r in recs if split in r.splits and r.splits[split] not in recipe.val_parts]
 
 
+def _labels_from_score(store: Store, recipe: Recipe, idm: list[EpisodeRecord]
+                       ) -> tuple[list[EpisodeRecord], list[EpisodeRecord]]:
+    """The IDM selection split by ``idm.optimal_from``: (chosen by the rule, the rest)."""
+    import numpy as np
+
+    from ldp_data.errors import QueryError
+    from ldp_data.scores import choose, score_column
+
+    lab = recipe.idm.optimal_from
+    assert lab is not None
+    try:
+        col = score_column(store, lab.score)
+    except QueryError as exc:
+        raise ConfigError(f"recipe {recipe.name}: idm.optimal_from.score: {exc}") from None
+    unscored = [r.id for r in idm if col not in r.scores]
+    if unscored:
+        raise ConfigError(f"recipe {recipe.name}: idm.optimal_from: {len(unscored)} of the IDM's {len(idm)} "
+                          f"episodes have no {col} (e.g. episode {unscored[0]}); score them with ldp-data score")
+    if not idm:
+        return [], []
+    try:
+        chosen = set(choose(np.array([r.id for r in idm]), np.array([r.scores[col] for r in idm]), lab.rule))
+    except (ConfigError, QueryError) as exc:
+        raise ConfigError(f"recipe {recipe.name}: idm.optimal_from.rule: {exc}") from None
+    return [r for r in idm if r.id in chosen], [r for r in idm if r.id not in chosen]
+
+
 def resolve(recipe: Recipe, store: Store) -> ResolvedData:
     """Check ``recipe`` against ``store``; return the episode ids feeding each model."""
     name = recipe.name
@@ -256,8 +293,11 @@ def resolve(recipe: Recipe, store: Store) -> ResolvedData:
             raise ConfigError(f"recipe {name}: planner.where selects {len(bad)} non-optimal episodes "
                               f"(e.g. {bad[0]}); set planner.include_suboptimal to plan on them")
     idm = [r for r in _select(store, recipe, recipe.idm, "idm") if r.has_actions]
-    idm_opt = [r for r in idm if r.optimal is True]
-    idm_sub = [r for r in idm if r.optimal is not True]
+    if recipe.idm.optimal_from is not None:
+        idm_opt, idm_sub = _labels_from_score(store, recipe, idm)
+    else:
+        idm_opt = [r for r in idm if r.optimal is True]
+        idm_sub = [r for r in idm if r.optimal is not True]
     val = ([r for r in store.episodes() if recipe.split and r.splits.get(recipe.split) in recipe.val_parts]
            if recipe.split else [])
     roles = (("planner", planner),) if recipe.data.image_key is None else (("vae", vae), ("planner", planner))

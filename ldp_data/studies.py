@@ -85,6 +85,15 @@ class StudyEval(_Strict):
     sample_seed: int = 0
 
 
+class StudyScore(_Strict):
+    """A score the study computes on its store (once, if the store lacks it) before training,
+    for variants whose ``idm.optimal_from`` labels episodes by it."""
+
+    method: str = Field(description="smoothness | idle | mi | success-classifier (ldp-data score)")
+    where: str = Field("has_actions=true", description="episodes to score (a query)")
+    options: dict[str, Any] = Field(default_factory=dict, description="ldp-data score options (k, pca, ...)")
+
+
 class Variant(_Strict):
     name: str
     recipe: str = Field(description="recipe path, relative to the study file")
@@ -98,6 +107,7 @@ class Study(_Strict):
     split: StudySplit
     variants: list[Variant] = Field(min_length=1)
     seeds: list[int] = Field(default_factory=lambda: [1], min_length=1)
+    scores: list[StudyScore] = Field(default_factory=list, description="scores computed before training")
     sets: dict[str, Any] = Field(default_factory=dict, description="dotted overrides for every variant")
     eval: StudyEval = Field(default_factory=StudyEval)
     out: str | None = Field(None, description="output directory (default: runs/study-<name>)")

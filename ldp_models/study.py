@@ -210,13 +210,15 @@ def run_study(study: Study, *, cells: str | None = None, quick: bool = False, ou
             raise ConfigError(f"store: {study.store} does not exist and the study has no build section")
         build_store(study, say)
     split_counts = ensure_split(study)
+    scores = ensure_scores(study, say)
     # every recipe against the store, before anything trains
     recipes = {}
+    labels: dict[tuple[str, int], dict[str, int]] = {}
     with Store.open(study.store) as st:
         for v, seed in chosen:
             r = _cell_recipe(study, v, seed, quick)
             try:
-                resolve(r, st)
+                labels[(v.name, seed)] = _idm_labels(resolve(r, st), st)
             except ConfigError as exc:
                 raise ConfigError(f"variants.{v.name}: {exc}") from None
             if not r.eval.env:
@@ -266,6 +268,8 @@ def run_study(study: Study, *, cells: str | None = None, quick: bool = False, ou
             evals[sp.label] = d
         metrics = json.loads((cdir / "run" / "metrics.json").read_text())
         cell = {"variant": v.name, "seed": seed, "recipe": r.name, "method": r.method, "counts": res.counts,
+                "idm_labels": labels[(v.name, seed)], "idm_optimal_from": (r.idm.optimal_from.model_dump()
+                                                                          if r.idm.optimal_from else None),
                 "metrics": metrics, "train_s": round(train_s, 1), "seconds": round(time.perf_counter() - t0, 1),
                 "evals": {lab: {kk: e[kk] for kk in ("episodes", "successes", "success_rate", "ci95", "seconds",
                                                      "steps_to_success")} | {"per_episode": e["per_episode"]}
@@ -279,6 +283,48 @@ def run_study(study: Study, *, cells: str | None = None, quick: bool = False, ou
     (out_dir / "study.md").write_text(markdown_table(summary))
     plot(summary, out_dir / "study.png")
     return summary
+
+
+def ensure_scores(study: Study, log: ProgressFn) -> dict[str, Any]:
+    """Compute each of the study's ``scores`` the store lacks; return what the columns record."""
+    import dataclasses
+
+    from ldp_data.scores import PARTS, ScoreOptions, check_method, score_store
+    from ldp_data.store import Store
+
+    out: dict[str, Any] = {}
+    for k, sc in enumerate(study.scores):
+        method = check_method(sc.method)
+        known = {f.name for f in dataclasses.fields(ScoreOptions)}
+        bad = sorted(set(sc.options) - known)
+        if bad:
+            raise ConfigError(f"scores.{k}.options: unknown option '{bad[0]}' (options: {', '.join(sorted(known))})")
+        col = PARTS[method][0]
+        with Store.open(study.store) as st:
+            have = col in st.score_names
+            info = st.column_info(col) if have else None
+        if have and info is not None and (info.get("where") != sc.where or any(
+                info.get("options", {}).get(key) != val for key, val in sc.options.items())):
+            raise ConfigError(f"scores.{k}: the store's {col} was computed with where '{info.get('where')}' and "
+                              f"options {info.get('options')}, not as the study asks (drop it with "
+                              f"ldp-data score --drop, or use another store)")
+        if not have:
+            log(f"score: {method} on '{sc.where}'")
+            opts = ScoreOptions(**{**sc.options, **({"state_keys": tuple(sc.options["state_keys"])}
+                                                   if "state_keys" in sc.options else {})})
+            with Store.open(study.store, mode="a", command=f"study {study.name}: score") as st:
+                score_store(st, method, sc.where, opts)
+                info = st.column_info(col)
+        out[col] = {"where": sc.where, "options": (info or {}).get("options", {})}
+    return out
+
+
+def _idm_labels(data: Any, store: Any) -> dict[str, int]:
+    """How the IDM's optimal half agrees with the episodes' own ``optimal`` flags."""
+    flags = {r.id: r.optimal for r in store.episodes()}
+    return {"idm_optimal": len(data.idm_optimal), "idm_suboptimal": len(data.idm_suboptimal),
+            "idm_optimal_flagged_optimal": sum(flags[i] is True for i in data.idm_optimal),
+            "idm_suboptimal_flagged_optimal": sum(flags[i] is True for i in data.idm_suboptimal)}
 
 
 # -- summary ----------------------------------------------------------------------------------------
@@ -327,6 +373,7 @@ def summarise(study: Study, out_dir: Path, split_counts: dict[str, int], eval_se
                 "planner_repeat_mse": mean_metric("planner_repeat_mse"),
                 "idm_action_mse": mean_metric("idm_action_mse"),
                 "train_s": round(float(np.mean([c["train_s"] for c in mine])), 1),
+                "idm_optimal_from": mine[0].get("idm_optimal_from"), "idm_labels": mine[0].get("idm_labels"),
             })
     return {"study": study.name, "quick": quick, "store": Path(study.store).name, "split": split_counts,
             "eval": {"env": study.eval.env, "episodes": len(eval_seeds), "seeds": [eval_seeds[0], eval_seeds[-1]],
@@ -374,6 +421,15 @@ def markdown_table(summary: dict[str, Any]) -> str:
     if rec:
         lines += ["", f"Cheapest sampler inside DDPM-100's 95 % interval for every variant: "
                       f"**{rec['sampler'] or 'none'}** (inside: {', '.join(rec['within_ddpm100_ci']) or 'none'})."]
+    seen = set()
+    for r in summary["rows"]:
+        lab, frm = r.get("idm_labels"), r.get("idm_optimal_from")
+        if frm and lab and r["variant"] not in seen:
+            seen.add(r["variant"])
+            lines += ["", f"{r['variant']}: the IDM's optimal half is `{frm['score']}` {frm['rule']} within its "
+                          f"selection — {lab['idm_optimal']} episodes, {lab['idm_optimal_flagged_optimal']} of them "
+                          f"flagged optimal by success; its suboptimal half {lab['idm_suboptimal']} episodes, "
+                          f"{lab['idm_suboptimal_flagged_optimal']} flagged optimal."]
     lines += ["", f"Wall time of the finished cells: {summary['wall_s_cells'] / 60:.1f} min."]
     return "\n".join(lines) + "\n"
 

@@ -168,3 +168,44 @@ def test_bad_study_files_fail_before_training(lift_store: Path, tmp_path: Path) 
     with pytest.raises(ConfigError, match=r"eval.seed: episodes 0..2 of the store were recorded from eval seeds"):
         run_study(clash, quick=True)
     assert not (tmp_path / "out-quick" / "cells").exists()  # nothing trained
+
+
+def test_study_cell_labels_the_idm_by_a_score(lift_store: Path, tmp_path: Path) -> None:
+    """The study computes its scores once, and a variant's IDM optimal half comes from one."""
+    from ldp_data.store import Store
+    from ldp_data.studies import Study
+    from ldp_models.study import run_study
+
+    store = tmp_path / "scored.zarr"
+    import shutil
+
+    shutil.copytree(lift_store, store)
+    variants = [{"name": "by_score", "recipe": str(RECIPES / "ldp_subopt.yaml"),
+                 "sets": {"idm.optimal_from": {"score": "smoothness.jerk", "rule": "top:2"}}}]
+    f = _study_file(tmp_path, store, variants=variants, scores=[{"method": "smoothness"}])
+    summary = run_study(Study.load(f), quick=True)
+    with Store.open(store) as st:
+        assert "score.smoothness.jerk" in st.score_names
+        jerk = {r.id: r.scores["score.smoothness.jerk"] for r in st.episodes("has_actions=true")}
+        pool = [r.id for r in st.episodes() if r.splits.get("study") in ("expert", "suboptimal")]
+        n_logged = len(st.provenance())
+    cell = json.loads((tmp_path / "out-quick" / "cells" / "by_score" / "seed1" / "cell.json").read_text())
+    best2 = sorted(sorted(pool, key=lambda i: (-jerk[i], i))[:2])
+    assert cell["idm_optimal_from"] == {"score": "smoothness.jerk", "rule": "top:2"}
+    assert cell["counts"]["idm_optimal"] == 2 and cell["counts"]["idm_suboptimal"] == len(pool) - 2
+    assert cell["idm_labels"]["idm_optimal"] == 2
+    assert "the IDM's optimal half is `smoothness.jerk` top:2" in (tmp_path / "out-quick" / "study.md").read_text()
+    assert summary["rows"][0]["idm_labels"] == cell["idm_labels"]
+    # the chosen episodes are the two best-scored of the IDM's pool, and they fed the IDM
+    sel = json.loads((tmp_path / "out-quick" / "cells" / "by_score" / "seed1" / "run" / "selection.json").read_text())
+    assert sel["ids"]["idm_optimal"] == best2
+    with Store.open(store) as st:
+        flagged = sum(st.episode(i).optimal is True for i in best2)
+    assert cell["idm_labels"]["idm_optimal_flagged_optimal"] == flagged
+    # scores are computed once: a second run does not rescore
+    run_study(Study.load(f), quick=True)
+    with Store.open(store) as st:
+        assert len(st.provenance()) == n_logged
+    with pytest.raises(ConfigError, match=r"scores.0: the store's score.smoothness was computed with where"):
+        run_study(Study.load(_study_file(tmp_path, store, variants=variants,
+                                         scores=[{"method": "smoothness", "where": "optimal=true"}])), quick=True)

@@ -311,28 +311,38 @@ def select(store: Store, score: str, rule: str = "top-half", where: str | Query 
     quantiles taken over the scored episodes ``where`` selects. Unscored episodes are never chosen;
     ties break by episode id. Returns the ids sorted ascending.
     """
-    import re
+    col = score_column(store, score)
+    recs = [r for r in store.episodes(where) if col in r.scores]
+    if not recs:
+        raise QueryError(f"{store.path}: no episode selected by '{as_query(where).text}' has a {col}")
+    return choose(np.array([r.id for r in recs]), np.array([r.scores[col] for r in recs]), rule)
 
+
+def score_column(store: Store, score: str) -> str:
+    """``score.mi`` for ``mi`` or ``score.mi``; a one-line error when the store has no such column."""
     col = score if score.startswith("score.") else f"score.{score}"
     if col not in store.score_names:
         raise QueryError(f"{store.path}: no score '{col}' (scores: {', '.join(store.score_names) or 'none'}; "
                          f"compute one with ldp-data score)")
-    recs = [r for r in store.episodes(where) if col in r.scores]
-    if not recs:
-        raise QueryError(f"{store.path}: no episode selected by '{as_query(where).text}' has a {col}")
-    vals = np.array([r.scores[col] for r in recs])
-    ids = np.array([r.id for r in recs])
+    return col
+
+
+def choose(ids: np.ndarray, vals: np.ndarray, rule: str) -> list[int]:
+    """The ids a score ``rule`` picks among scored episodes ``ids`` with values ``vals`` (higher is
+    better; see :func:`select` for the rules); sorted ascending, ties broken by id."""
+    import re
+
     rule = rule.strip()
     m = re.fullmatch(r"(top|bottom)(?:-half|:(\d+(?:\.\d+)?)(%?))", rule)
     if m:
         if m.group(2) is None:
-            count = len(recs) // 2 if m.group(1) == "top" else len(recs) - len(recs) // 2
+            count = len(ids) // 2 if m.group(1) == "top" else len(ids) - len(ids) // 2
             count = max(count, 1)
         elif m.group(3):
             pct = float(m.group(2))
             if not 0 < pct <= 100:
                 raise ConfigError(f"score rule '{rule}': the share must be in (0, 100]%")
-            count = max(1, int(round(pct / 100 * len(recs))))
+            count = max(1, int(round(pct / 100 * len(ids))))
         else:
             count = int(float(m.group(2)))
         order = np.lexsort((ids, -vals if m.group(1) == "top" else vals))
