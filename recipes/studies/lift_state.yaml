@@ -1,6 +1,6 @@
 # What each kind of data buys on Lift, in state space, on a 2-core CPU (docs/training.md, "Studies").
 # The paper's protocol: 3 expert demos (the first by id), 100 action-free demos, failed rollouts
-# as suboptimal data, 3 held-out demos for the planner/IDM errors. 5 variants x 2 training seeds,
+# as suboptimal data, 3 held-out demos for the planner/IDM errors. 6 variants x 2 training seeds,
 # each evaluated on the same 50 env seeds (100000-100049, which no stored episode was recorded
 # from) with DDPM-100 and two DDIM-10 samplers.
 #   ldp-data study recipes/studies/lift_state.yaml            # builds the store if it is missing
@@ -22,7 +22,14 @@ variants:
   - {name: ldp_actionfree, recipe: ../lift/state/ldp_actionfree.yaml}
   - {name: ldp_subopt, recipe: ../lift/state/ldp_subopt.yaml}
   - {name: ldp_actionfree_subopt, recipe: ../lift/state/ldp_actionfree_subopt.yaml}
+  # "labelled by score" beside "labelled by success" (ldp_subopt): the IDM's optimal half is the
+  # top half of its 203 action-labelled episodes (3 experts + 200 failures) by score.mi, the rest
+  # its suboptimal half; the planner still trains on the success-labelled experts + action-free.
+  - {name: ldp_subopt_mi, recipe: ../lift/state/ldp_subopt.yaml,
+     sets: {idm.optimal_from: {score: mi, rule: top-half}}}
 seeds: [1, 2]
+scores:
+  - {method: mi, where: "has_actions=true"}
 eval:
   env: Lift
   episodes: 50
