@@ -1,0 +1,5 @@
+# State-space preset of can/ldp: same data routing, low-dim observations, CPU-sized (recipes/state.yaml).
+# Not yet measured closed loop (the Lift state study is: docs/results/lift-state-study.md).
+extends: [../ldp.yaml, ../../state.yaml]
+name: can-ldp-state
+store: ../../stores/can_state.zarr
