@@ -93,7 +93,16 @@ class Horizons(_Strict):
 class Normalization(_Strict):
     widen: float = Field(0.1, ge=0.0, description="widen proprio min/max by this fraction (the original: 0.1)")
     latent_bound: float | None = Field(None, gt=0, description="fixed |latent| bound; null: computed from data")
+    latent: Literal["shared", "per_dim"] = Field(
+        "shared", description="shared: one |latent| bound for every latent dim (the original); per_dim: each "
+                              "dim its own widened min/max, like proprio")
     action: Literal["clip", "minmax"] = Field("clip", description="clip: actions already in [-1, 1] (robomimic)")
+
+    @model_validator(mode="after")
+    def _one_latent_rule(self) -> Normalization:
+        if self.latent == "per_dim" and self.latent_bound is not None:
+            raise ValueError("latent_bound is a shared bound: it does not go with latent: per_dim")
+        return self
 
 
 class ModelSizes(_Strict):

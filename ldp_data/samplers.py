@@ -119,9 +119,10 @@ def _widen(lo: np.ndarray, hi: np.ndarray, frac: float) -> tuple[np.ndarray, np.
 
 def compute_stats(
     store: Store, layout: ObsLayout, obs_episodes: Sequence[int], action_episodes: Sequence[int], *,
-    widen: float = 0.1, latent_bound: float | None = None, action_mode: str = "clip",
+    widen: float = 0.1, latent_bound: float | None = None, action_mode: str = "clip", latent_per_dim: bool = False,
 ) -> Stats:
-    """Statistics from the given (training) episodes only; latent dims share one scalar bound."""
+    """Statistics from the given (training) episodes only; latent dims share one scalar bound
+    (the original code), or with ``latent_per_dim`` each its own widened min/max like proprio."""
     if not obs_episodes:
         raise ConfigError("normalisation: no training episodes to compute statistics from")
     dims = layout.dims(store)
@@ -132,7 +133,7 @@ def compute_stats(
         lo = np.minimum(lo, np.nanmin(x, axis=0))
         hi = np.maximum(hi, np.nanmax(x, axis=0))
     lo, hi = _widen(lo, hi, widen)
-    if layout.latent_key:
+    if layout.latent_key and not latent_per_dim:
         d = dims[0][1]
         bound = latent_bound if latent_bound is not None else float(np.max(np.abs(np.r_[lo[:d], hi[:d]])))
         lo[:d], hi[:d] = -bound, bound

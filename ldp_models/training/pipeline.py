@@ -294,7 +294,8 @@ def train(recipe: Recipe, run_dir: str | Path, *, progress: ProgressFn | None = 
     with Store.open(recipe.store) as st:
         stats = compute_stats(st, layout, data.planner, data.idm_optimal + data.idm_suboptimal,
                               widen=recipe.normalization.widen, latent_bound=recipe.normalization.latent_bound,
-                              action_mode=recipe.normalization.action)
+                              action_mode=recipe.normalization.action,
+                              latent_per_dim=recipe.normalization.latent == "per_dim")
         obs_dim = sum(d for _, d in layout.dims(st))
     if master:
         (run / "stats.json").write_text(json.dumps(stats.to_json(), indent=1))
