@@ -278,6 +278,7 @@ def run_study(study: Study, *, cells: str | None = None, quick: bool = False, ou
         lock.unlink(missing_ok=True)
         durations.append(time.perf_counter() - t0)
     summary = summarise(study, out_dir, split_counts, eval_seeds, quick)
+    summary["scores"] = scores
     summary["wall_s_this_run"] = round(time.perf_counter() - t_study, 1)
     _write_json(out_dir / "study.json", summary)
     (out_dir / "study.md").write_text(markdown_table(summary))
