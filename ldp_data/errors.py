@@ -9,6 +9,7 @@ Each class also subclasses the builtin a caller would naturally catch::
      ├── StoreError (RuntimeError)          the store is missing, corrupt or of another version
      │    ├── StoreLockedError              another writer holds the store
      │    ├── ReadOnlyStoreError            a write on a store opened for reading
+     │    ├── CollectionError               a collection manifest or its shards do not fit together
      │    └── StoreFormatError (ValueError) an episode does not fit the store's streams
      ├── QueryError (ValueError)            a query string or selection is malformed/impossible
      ├── EpisodeNotFoundError (KeyError)    no episode with that id
@@ -57,6 +58,10 @@ class StoreLockedError(StoreError):
 
 class ReadOnlyStoreError(StoreError):
     """A write was attempted on a store opened read-only."""
+
+
+class CollectionError(StoreError):
+    """A collection manifest is malformed, or its shards do not fit together (streams, counts)."""
 
 
 class StoreFormatError(StoreError, ValueError):

@@ -132,8 +132,9 @@ def summarize(store: Store, query: str | Query | None = None) -> dict[str, Any]:
          "derived_from": spec.derived_from}
         for name, spec in store.stream_specs.items()
     ]
-    size = _dir_size(store.path)
-    return {
+    collection = store.describe() if hasattr(store, "shard_paths") else None  # a collection of shards
+    size = _dir_size(store.path) if collection is None else sum(_dir_size(p) or 0 for p in store.shard_paths)
+    out = {
         "store": str(Path(store.path).name) if "://" not in store.path else store.path,
         "schema_version": store.info.schema_version,
         "query": q.text,
@@ -162,6 +163,9 @@ def summarize(store: Store, query: str | Query | None = None) -> dict[str, Any]:
         "scores": score_summary(store, recs),
         "provenance_records": len(store.provenance()),
     }
+    if collection is not None:
+        out["collection"] = collection
+    return out
 
 
 def render_summary(summary: dict[str, Any]) -> None:
@@ -175,6 +179,23 @@ def render_summary(summary: dict[str, Any]) -> None:
               f"{summary['episodes']} episodes, {summary['frames']} frames"
               + (f"  (query: {summary['query']})" if summary["query"] else "")
               + (f"  {size / 1e6:.1f} MB on disk" if size is not None else ""))
+    coll = summary.get("collection")
+    if coll:
+        t = Table(title=f"collection: {len(coll['shards'])} shards")
+        for c in ("shard", "path", "episodes", "steps", "ids"):
+            t.add_column(c)
+        for sh in coll["shards"]:
+            t.add_row(str(sh["index"]), sh["path"], str(sh["episodes"]), str(sh["steps"]), "{}..{}".format(*sh["ids"]))
+        con.print(t)
+        for sh in coll["shards"]:
+            if sh["not_shown"]:
+                con.print(f"shard {sh['index']} holds {sh['not_shown']} episodes past the manifest's pin "
+                          f"(rerun 'ldp-data collection create' to include them)")
+        if coll["duplicate_episodes"]:
+            con.print(f"{coll['duplicate_episodes']} episodes repeat another episode's content (the same file in "
+                      f"two shards?); merge keeps one copy")
+        if coll["dropped_streams"]:
+            con.print("derived streams left out (they differ between shards): " + ", ".join(coll["dropped_streams"]))
     t = Table(title="episodes by source × flags")
     for c in ("source", "optimal", "has_actions", "episodes", "frames"):
         t.add_column(c, justify="right" if c in ("episodes", "frames") else "left")

@@ -35,6 +35,7 @@ COMMAND_MODULES = [
     "ldp_data.cli.interop",
     "ldp_data.cli.view_cmd",
     "ldp_data.cli.score_cmds",
+    "ldp_data.cli.collection_cmds",
 ]
 
 for _name in COMMAND_MODULES:

@@ -14,6 +14,29 @@ StoreArg = Annotated[Path, typer.Option("--store", "-s", help="Store directory (
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
 
 
+ShardIndexOpt = Annotated[int | None, typer.Option(
+    "--shard-index", help="Array job: this task's shard (default: JOB_COMPLETION_INDEX or SLURM_ARRAY_TASK_ID).")]
+NumShardsOpt = Annotated[int | None, typer.Option(
+    "--num-shards", help="Array job: tasks in all; file k of the sorted list goes to shard k mod N "
+                         "(default: SLURM_ARRAY_TASK_COUNT). --store must contain {index}.")]
+
+
+def pick_shard(files: list[Path], store: Path, index: int | None,
+               count: int | None) -> tuple[list[Path], Path, dict[str, int] | None]:
+    """The files and store of this array task, and ``{index, count}`` (all files, the store itself
+    and None when not sharding: no option given and no ``{index}`` in the store path)."""
+    from ldp_data.store.collection import PLACEHOLDER, files_for_shard, shard_store_path, shard_task
+
+    if index is None and count is None and PLACEHOLDER not in str(store):
+        return files, store, None
+    index, count = shard_task(index, count)
+    mine = files_for_shard([str(f) for f in files], index, count)
+    out = shard_store_path(store, index)
+    if not mine:
+        console.print(f"shard {index} of {count}: no files ({len(set(map(str, files)))} files in all); nothing to do")
+    return [Path(f) for f in mine], out, {"index": index, "count": count}
+
+
 def progress() -> Progress:
     return Progress(TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TimeElapsedColumn(), console=console, transient=True)
@@ -57,12 +80,22 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         frames_per_chunk: Annotated[int, typer.Option("--frames-per-chunk", help="For a new store: frames per image chunk.")] = 1,
         state_only: Annotated[bool, typer.Option(
             "--state-only", help="Accept files without obs/ (states and actions only); default: refuse them.")] = False,
+        shard_index: ShardIndexOpt = None,
+        num_shards: NumShardsOpt = None,
         json_out: JsonOpt = False,
     ) -> None:
         """Ingest robomimic HDF5 files (demos, or rollouts in robomimic format).
 
         Example: ldp-data ingest robomimic lift_image.hdf5 --store lift.zarr --image-size 64
+
+        Array job (docs/cluster.md): each task ingests its share of the files into its own shard:
+          ldp-data ingest robomimic data/*.hdf5 --store shards/part-{index}.zarr --num-shards 8
         """
+        files, store, shard = pick_shard(files, store, shard_index, num_shards)
+        if not files:
+            if json_out:
+                print_json({"added": 0, "files": 0, "shard": shard})
+            return
         from ldp_data.sources.base import ingest_sources, iter_factories, parse_image_size
         from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
         from ldp_data.store import Store

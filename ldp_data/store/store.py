@@ -219,10 +219,15 @@ class Store:
 
     @classmethod
     def open(cls, path: str | Path, mode: str = "r", *, command: str = "") -> Store:
-        """``mode='r'`` reads (local path or any fsspec URL); ``mode='a'`` takes the writer lock."""
+        """``mode='r'`` reads (local path or any fsspec URL); ``mode='a'`` takes the writer lock.
+        A collection manifest (``store/collection.py``) opens as a :class:`Collection` of its shards."""
         if mode not in ("r", "a"):
             raise StoreError(f"mode must be 'r' or 'a', got '{mode}'")
         spath = str(path)
+        from ldp_data.store.collection import Collection, is_manifest
+
+        if is_manifest(spath):
+            return Collection.open(spath, mode, command=command)  # type: ignore[return-value]
         is_url = "://" in spath
         if not is_url and not (Path(spath) / "zarr.json").exists():
             raise StoreError(f"{spath}: no store here (create one with an ingest command or Store.create)")
