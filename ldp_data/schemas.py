@@ -15,6 +15,7 @@ from ldp_data.interop.models import DPZarrAttrs, HFSidecar, LeRobotSidecar, Robo
 from ldp_data.models import EpisodeRecord, ProvenanceRecord, StoreInfo, StreamSpec, TextColumnAttrs
 from ldp_data.recipes import Recipe
 from ldp_data.sources.teleop.mapping import TeleopMapping
+from ldp_data.store.collection import CollectionManifest
 from ldp_data.studies import Study
 
 SCHEMA_MODELS: dict[str, type[BaseModel]] = {
@@ -30,6 +31,7 @@ SCHEMA_MODELS: dict[str, type[BaseModel]] = {
     "interop-robomimic-attrs": RobomimicAttrs,
     "recipe": Recipe,
     "study": Study,
+    "collection-manifest": CollectionManifest,
 }
 
 SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"

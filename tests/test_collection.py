@@ -275,8 +275,7 @@ def test_merge_gives_the_single_store_ingest(built: dict, tmp_path: Path) -> Non
         assert [p.command for p in prov] == ["merge"] and len(prov[0].args["shards"]) == N_SHARDS
         assert all(s["provenance"][0]["command"] == "ingest robomimic" for s in prov[0].args["shards"])
     # merging again (a rerun, or the shards named one by one) adds nothing: counts in = out
-    again = run_cli("merge", *map(str, built["shards"]), "--store", str(out), "--json", check=True)
-    d = json.loads(again.stdout)
+    d = merge(built["shards"], out).as_dict()
     assert (d["episodes_in"], d["added"], d["duplicates"]) == (n, 0, n)
 
 
@@ -418,7 +417,9 @@ def test_pinned_counts_keep_ids_when_a_shard_grows(built: dict, tmp_path: Path) 
     assert read_manifest(pinned).shards[0].path == "shards/part-0.zarr"  # relative to the manifest
     before = [(r.id, r.content_hash) for r in Collection.open(pinned).episodes()]
     extra = write_robomimic(tmp_path / "extra.hdf5", n_demos=2, length=6, image_size=12, seed=99)
-    run_cli("ingest", "robomimic", str(extra), "--store", str(shards[0]), check=True)
+    with Store.open(shards[0], mode="a") as st:
+        ingest_sources(st, [lambda: RobomimicSource(str(extra), RobomimicOptions())], command="ingest robomimic",
+                       args={})
     with Collection.open(pinned) as c:
         assert [(r.id, r.content_hash) for r in c.episodes()] == before
         assert c.describe()["shards"][0]["not_shown"] == 2
@@ -447,3 +448,62 @@ def test_array_task_without_placeholder_or_files(built: dict, tmp_path: Path) ->
     proc = run_cli("ingest", "robomimic", str(built["files"][0]), "--store", str(tmp_path / "p-{index}.zarr"),
                    "--shard-index", "1", "--num-shards", "2", "--json", check=True)
     assert json.loads(proc.stdout)["added"] == 0 and not list(tmp_path.glob("p-*"))
+    proc = run_cli("ingest", "robomimic", str(built["files"][0]), "--store", str(built["manifest"]))
+    assert_one_line_error(proc, "ReadOnlyStoreError", "does not take new episodes")
+
+
+def _copy_collection(built: dict, tmp_path: Path) -> Path:
+    import shutil
+
+    d = tmp_path / "c"
+    shutil.copytree(built["dir"] / "shards", d / "shards")
+    manifest = d / "c.json"
+    write_manifest(manifest, [d / "shards" / f"part-{i}.zarr" for i in range(N_SHARDS)])
+    return manifest
+
+
+def test_scores_and_trims_through_a_collection(built: dict, tmp_path: Path) -> None:
+    """score and trim on a manifest give every episode the value the same command gives it on
+    the single store (the columns are written into each shard)."""
+    import shutil
+
+    from ldp_data.scores import score_store
+
+    manifest = _copy_collection(built, tmp_path)
+    single = tmp_path / "single.zarr"
+    shutil.copytree(built["single"], single)
+    got = []
+    for path in (manifest, single):
+        with Store.open(path, mode="a", command="score") as st:
+            res = score_store(st, "smoothness")
+            assert res.scored == st.n_episodes
+        with Store.open(path) as st:
+            got.append({r.content_hash: r.scores for r in st.episodes()})
+    assert got[0] == got[1] and all("score.smoothness" in s for s in got[0].values())
+    with Store.open(manifest) as coll:
+        assert len(coll.episodes("score.smoothness < q25")) == len(Store.open(single).episodes("score.smoothness < q25"))
+        assert coll.column_info("score.smoothness")["method"] == "smoothness"
+    proc = run_cli("trim", str(manifest), "--idle", "--json", check=True)
+    assert json.loads(proc.stdout)["matched"] == len(got[0])
+
+
+def test_derived_stream_written_into_every_shard(built: dict, tmp_path: Path) -> None:
+    """What train does with latents: blocks by collection step land in the shards holding the
+    steps; a derived stream only some shards hold is left out of the collection, with a warning."""
+    from ldp_data.store.collection import CollectionWarning
+
+    manifest = _copy_collection(built, tmp_path)
+    with Store.open(manifest, mode="a", command="encode") as coll:
+        blocks = [(r.start, np.full((r.length, 2), r.id, np.float32)) for r in coll.episodes()]
+        with coll.operation("train: encode latents", {}):
+            coll.write_derived_stream("latent/test", [2], "float32", {"vae_checkpoint": "abc"}, iter(blocks))
+    with Store.open(manifest) as coll:
+        assert coll.stream_specs["latent/test"].derived_from == {"vae_checkpoint": "abc"}
+        for r in coll.episodes():
+            assert (coll.read_episode(r.id, ["latent/test"])["latent/test"] == r.id).all()
+    shard0 = tmp_path / "c" / "shards" / "part-0.zarr"
+    with Store.open(shard0, mode="a") as st, st.operation("other vae"):
+        st.write_derived_stream("latent/test", [2], "float32", {"vae_checkpoint": "other"}, iter(()))
+    with pytest.warns(CollectionWarning, match="latent/test.*different producers"):
+        coll = Collection.open(manifest)
+    assert "latent/test" not in coll.stream_specs and coll.describe()["dropped_streams"] == ["latent/test"]

@@ -26,12 +26,9 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
                            "(ids of later shards then shift).")] = False,
         json_out: JsonOpt = False,
     ) -> None:
-        """Write a collection manifest naming store shards; every reader then takes the manifest
-        where it takes a store (train, inspect, view, a recipe's store:).
+        """Write a collection manifest naming store shards: every reader then takes it where it takes a store.
 
-        Shard paths are stored relative to the manifest. Each shard is opened and the streams
-        are checked to agree before the file is (atomically) written. By default each shard's
-        current episode count is pinned, so collection ids stay fixed if a shard grows later.
+        Works with train, inspect, label, split, score and a recipe's store:. Shard paths are kept relative to the manifest; the shards' streams are checked to agree first, and each shard's episode count is pinned (ids stay fixed if a shard grows; --live follows it).
 
         Example: ldp-data collection create lift.collection.json shards/part-*.zarr
         """
@@ -53,11 +50,9 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         store: Annotated[Path, typer.Option("--store", "-s", help="The merged store (created when missing).")],
         json_out: JsonOpt = False,
     ) -> None:
-        """Fold shards (or collections) into one store: every episode with its flags, tags,
-        provenance, splits, trims and scores; duplicates (same content) are counted, not copied.
+        """Fold shards (or collections) into one store: episodes with their flags, tags, splits, trims, scores.
 
-        A new store appears only when the merge is complete; an existing one gets the episodes
-        as one transaction (rolled back on any error). Derived streams (latents) are not copied.
+        Duplicates (same content) are counted, not copied. A new store appears only complete; an existing one takes the episodes as one transaction. Latent streams are not copied (train encodes them again).
 
         Example: ldp-data merge lift.collection.json --store lift.zarr
         """

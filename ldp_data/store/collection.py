@@ -250,6 +250,11 @@ class ConcatArray:
         raise StoreError(f"{self._c.path}: {self.name}: row {i} outside [0, {self.shape[0]})")
 
 
+class _TableView:
+    def __init__(self, extra: dict[str, np.ndarray]) -> None:
+        self.extra = extra
+
+
 class Collection:
     """Store shards read as one store: the read API of :class:`~ldp_data.store.Store` (what the
     samplers, recipes and ``inspect`` use) over collection-wide episode ids and global steps."""
@@ -378,6 +383,27 @@ class Collection:
     @property
     def score_names(self) -> list[str]:
         return sorted({n for st in self.shards for n in st.score_names})
+
+    @property
+    def table(self) -> _TableView:
+        """The derived episode-table columns (``extra``: ``score.*``, ``trim.*``) over the
+        collection, as :attr:`Store.table` has them (a shard without a column reads its fill)."""
+        from ldp_data.store._extra import dtype_fill
+
+        names = sorted({n for st in self.shards for n in st.table.extra})
+        extra = {}
+        for name in names:
+            dtype, fill = dtype_fill(name)
+            parts = []
+            for st, n in zip(self.shards, self.n_shown, strict=True):
+                col = st.table.extra.get(name)
+                part = np.full(n, fill, dtype=dtype)
+                if col is not None:
+                    m = min(n, len(col))
+                    part[:m] = col[:m]
+                parts.append(part)
+            extra[name] = np.concatenate(parts)
+        return _TableView(extra)
 
     def column_info(self, name: str) -> dict[str, Any]:
         for st in self.shards:

@@ -253,6 +253,11 @@ class Store:
         p = Path(path)
         if (p / "zarr.json").exists():
             return cls.open(p, mode="a", command=command)
+        from ldp_data.store.collection import is_manifest
+
+        if is_manifest(p):  # new episodes go into a shard
+            raise ReadOnlyStoreError(f"{p}: a collection manifest does not take new episodes: write to a new "
+                                     f"shard, then add it with 'ldp-data collection create'")
         return cls.create(p, command=command or "create", **create_kw)
 
     def close(self) -> None:
