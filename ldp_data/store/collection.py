@@ -463,10 +463,10 @@ class Collection:
             names = list(streams)
         if "action" in names and "action_valid" not in names:
             names.append("action_valid")
-        here, missing = self._shard_streams(k, names)
-        out = self.shards[k].read_steps(i, start, stop, here, include_stripped=include_stripped) if here else {}
         if not 0 <= start <= stop <= rec.length:
             raise StoreError(f"{self.path}: episode {ep_id}: steps [{start}, {stop}) outside [0, {rec.length})")
+        here, missing = self._shard_streams(k, names)
+        out = self.shards[k].read_steps(i, start, stop, here, include_stripped=include_stripped) if here else {}
         for n in missing:
             spec = self._specs[n]
             out[n] = np.full((stop - start, *spec.shape), _fill(spec.dtype), dtype=spec.dtype)
