@@ -507,3 +507,31 @@ def test_derived_stream_written_into_every_shard(built: dict, tmp_path: Path) ->
     with pytest.warns(CollectionWarning, match="latent/test.*different producers"):
         coll = Collection.open(manifest)
     assert "latent/test" not in coll.stream_specs and coll.describe()["dropped_streams"] == ["latent/test"]
+
+
+KILL_CHILD = """
+import os, signal, sys
+from ldp_data.store.merge import merge
+seen = []
+def on_episode():
+    seen.append(1)
+    if len(seen) == 4:  # four episodes committed into the hidden build: die without cleaning up
+        os.kill(os.getpid(), signal.SIGKILL)
+merge([sys.argv[1]], sys.argv[2], on_episode=on_episode)
+"""
+
+
+def test_merge_killed_mid_way_leaves_no_store(built: dict, tmp_path: Path) -> None:
+    """SIGKILL half-way through a merge into a new store: nothing at OUT; the rerun merges all and
+    removes the killed merge's hidden build."""
+    out = tmp_path / "merged.zarr"
+    proc = subprocess.run([sys.executable, "-c", KILL_CHILD, str(built["manifest"]), str(out)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == -9, proc.stderr
+    assert not out.exists()
+    left = [p for p in tmp_path.iterdir() if p.name.startswith(".merged.zarr.")]
+    assert len(left) == 1  # the half-built store, hidden
+    res = merge([built["manifest"]], out)
+    assert len(res.added) == Store.open(built["single"]).n_episodes
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".merged.zarr.")]
+    _compare_to_single(out, built["single"])

@@ -115,7 +115,7 @@ def merge(sources: Sequence[str | Path], out: str | Path, *,
           on_total: Callable[[int], None] | None = None, on_episode: Callable[[], None] | None = None) -> MergeResult:
     """Copy every episode of ``sources`` (store directories and collection manifests, in order)
     into the store ``out`` (created when missing); see the module docstring for what is kept."""
-    from ldp_data.store.store import _BUILD_PREFIX, Store
+    from ldp_data.store.store import _BUILD_PREFIX, Store, _remove_abandoned_builds
 
     t0 = time.perf_counter()
     if not sources:
@@ -154,6 +154,8 @@ def merge(sources: Sequence[str | Path], out: str | Path, *,
             if out_p.exists() and (not out_p.is_dir() or any(out_p.iterdir())):
                 raise CollectionError(f"{out_p}: exists and is not a store; merge into a new path or an existing store")
             first = shards[0][1].info
+            out_p.parent.mkdir(parents=True, exist_ok=True)
+            _remove_abandoned_builds(out_p)  # a merge killed earlier left its hidden build behind
             build = out_p.parent / f"{_BUILD_PREFIX.format(name=out_p.name)}merge-{os.getpid()}-{uuid.uuid4().hex[:8]}"
             try:
                 with Store.create(build, image_codec=first.image_codec, frames_per_chunk=first.frames_per_chunk,
