@@ -8,6 +8,7 @@ skip-or-fail decision.
 from __future__ import annotations
 
 import io
+import re
 from typing import Any
 
 import numpy as np
@@ -93,6 +94,7 @@ def decode_compressed(msg: Any, size: tuple[int, int] | None = None, resample: s
         img = img.convert("RGB")
     except Exception as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        first = re.sub(r"<[^<>]* at 0x[0-9a-fA-F]+>", "the data", first)  # no object address: reports stay reproducible
         raise BadImage(f"cannot decode {fmt or 'compressed'} image of {len(data)} bytes: {first}") from None
     if size is not None and (img.height, img.width) != tuple(size):
         img = img.resize((size[1], size[0]), getattr(Image.Resampling, RESAMPLE[resample]))

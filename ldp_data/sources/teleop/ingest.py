@@ -1,7 +1,7 @@
 """Recordings -> :class:`~ldp_data.episode.Episode` objects, with an honest sync report.
 
-Pipeline per recording (all of it in memory before any episode is handed out, so a failure
-leaves nothing half-built):
+Pipeline per recording. Steps 1-4 are whole-file but cheap (timestamps and low-dim vectors,
+8 bytes a number); steps 5-6 stream, so memory holds one episode's frames, not the file's:
 
 1. check the mapping against the file: every mapped topic present, of the expected type;
 2. pass 1 reads the mapped topics only, decodes low-dim messages into vectors and notes image
@@ -9,17 +9,24 @@ leaves nothing half-built):
 3. accounting: messages read per mapped topic vs the count the file states (an error if fewer
    or zero); time sources chosen (header stamps on another clock fall back to log time);
 4. steps: a fixed grid over the span where every required stream has data, or one step per
-   reference-topic message; every stream resampled (:mod:`.sync`);
-5. pass 2 decodes only the image messages that kept steps use, resized to the mapped size;
-6. steps where a required stream is missing, stale or bad are dropped; the rest is split into
-   episodes (whole file, at gaps, or at marker messages); actions from a command topic, from the
-   next state, or none (action-free).
+   reference-topic message; every stream resampled (:mod:`.sync`); steps where a required
+   stream is missing, stale or bad are dropped and the rest split into provisional episodes
+   (whole file, at gaps, or at marker messages);
+5. pass 2 reads the image topics once, in file order, one provisional episode at a time,
+   decoding only the image messages that kept steps use, resized to the mapped size; a frame
+   that fails to decode drops its steps, which may split or discard that episode;
+6. each final episode is built (actions from a command topic, from the next state, or none
+   (action-free)), handed out, and its frames freed before the next group is decoded.
+
+A failure mid-file raises after earlier episodes were handed out: the ingest driver
+(:func:`~ldp_data.sources.base.ingest_sources`) rolls the whole command back.
 """
 
 from __future__ import annotations
 
 import json
 import re
+from array import array
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +48,7 @@ IMAGE_TYPES = {
     "foxglove_msgs/msg/RawImage", "foxglove_msgs/msg/CompressedImage",
 }
 MAX_LISTED = 20
+NO_STAMP = np.iinfo(np.int64).min
 
 
 @dataclass
@@ -50,11 +58,14 @@ class _Stream:
     topic: str
     msgtype: str
     image: bool
-    log: list[int] = field(default_factory=list)
-    pub: list[int] = field(default_factory=list)
-    hdr: list[int | None] = field(default_factory=list)
-    vals: list[np.ndarray | None] = field(default_factory=list)
-    ordinals: list[int] = field(default_factory=list)
+    # pass 1 keeps 8 bytes per number (array('q' / 'd')), not a Python object per message
+    log: array = field(default_factory=lambda: array("q"))
+    pub: array = field(default_factory=lambda: array("q"))
+    hdr: array = field(default_factory=lambda: array("q"))  # NO_STAMP where a message has none
+    hdr_missing: int = 0
+    vals: array = field(default_factory=lambda: array("d"))  # rows of extractor.width, NaN for a bad message
+    lead_bad: int = 0  # bad messages before the first decodable one (the row width is not known yet)
+    ordinals: array = field(default_factory=lambda: array("q"))
     bad: dict[int, str] = field(default_factory=dict)  # ordinal -> reason
     extractor: Extractor | None = None
     # after pass 1
@@ -66,7 +77,8 @@ class _Stream:
     clock_offset_s: float | None = None
     non_monotonic: int = 0
     duplicates: int = 0
-    frames: dict[int, np.ndarray] = field(default_factory=dict)
+    frames: dict[int, np.ndarray] = field(default_factory=dict)  # decoded frames still needed (by ordinal)
+    frame_shape: tuple[int, int] | None = None  # of the first frame decoded
 
 
 def _interp(s: _Stream) -> str:
@@ -151,7 +163,7 @@ class TeleopIngest:
         wanted = set(by_topic) | set(extra)
         decoders = {t: self.rec.decoder(t) for t in sorted(wanted)}
         counts = dict.fromkeys(wanted, 0)
-        ref: dict[str, list[int]] = {"log": [], "pub": [], "hdr": []}
+        ref: dict[str, Any] = {"log": array("q"), "pub": array("q"), "hdr": array("q"), "hdr_missing": 0}
         marker: list[tuple[int, Any]] = []
         ref_topic = None if isinstance(self.m.reference, str) else self.m.reference.topic
         marker_topic = self.m.segmentation.marker_topic if self.m.segmentation.mode == "marker" else None
@@ -177,7 +189,8 @@ class TeleopIngest:
             if t == ref_topic:
                 ref["log"].append(raw.log_ns)
                 ref["pub"].append(raw.publish_ns)
-                ref["hdr"].append(hdr)  # type: ignore[arg-type]
+                ref["hdr"].append(NO_STAMP if hdr is None else hdr)
+                ref["hdr_missing"] += hdr is None
             if t == marker_topic:
                 val = None
                 if msg is not None and self.m.segmentation.marker_field:
@@ -189,14 +202,15 @@ class TeleopIngest:
             for s in ss:
                 s.log.append(raw.log_ns)
                 s.pub.append(raw.publish_ns)
-                s.hdr.append(hdr)
+                s.hdr.append(NO_STAMP if hdr is None else hdr)
+                s.hdr_missing += hdr is None
                 s.ordinals.append(ordinal)
                 if s.image:
                     if err is not None:
                         s.bad[ordinal] = err
                     continue
                 if err is not None:
-                    s.vals.append(None)
+                    self._bad_row(s)
                     s.bad[ordinal] = err
                     continue
                 if s.extractor is None:
@@ -205,13 +219,20 @@ class TeleopIngest:
                     except StructuralError as exc:
                         raise SourceError(self.uri, f"stream {s.name}: topic {t} ({s.msgtype}): {exc}") from None
                 try:
-                    s.vals.append(s.extractor(msg))
+                    s.vals.extend(np.asarray(s.extractor(msg), dtype=np.float64).ravel())
                 except BadMessage as exc:
-                    s.vals.append(None)
+                    self._bad_row(s)
                     s.bad[ordinal] = str(exc)
                 except StructuralError as exc:
                     raise SourceError(self.uri, f"stream {s.name}: topic {t} ({s.msgtype}): {exc}") from None
         return {"counts": counts, "ref": ref, "marker": marker}
+
+    @staticmethod
+    def _bad_row(s: _Stream) -> None:
+        if s.extractor is None:
+            s.lead_bad += 1
+        else:
+            s.vals.extend([np.nan] * s.extractor.width)
 
     def _ref_time_source(self) -> str:
         ref = self.m.reference
@@ -245,8 +266,8 @@ class TeleopIngest:
         if want == "publish":
             t, s.time_used = np.asarray(s.pub, dtype=np.int64), "publish"
         elif want == "header":
-            if any(h is None for h in s.hdr):
-                if s.image and all(h is None for h in s.hdr):
+            if s.hdr_missing:
+                if s.image and s.hdr_missing == len(s.hdr):
                     raise SourceError(self.uri, f"stream {s.name}: time_source header but {s.topic} messages have no header")
                 raise SourceError(self.uri, f"stream {s.name}: time_source header but some {s.topic} messages have no header stamp")
             hdr = np.asarray(s.hdr, dtype=np.int64)
@@ -273,14 +294,11 @@ class TeleopIngest:
         s.valid = np.array([o not in s.bad for o in ords], dtype=bool)
         if not s.image:
             width = s.extractor.width if s.extractor else 0
+            rows = np.frombuffer(s.vals, dtype=np.float64).reshape(-1, width) if width else np.zeros((0, 0))
             vals = np.full((len(ords), width), np.nan)
-            raw_vals = s.vals
-            for k, idx in enumerate(order):
-                v = raw_vals[idx]
-                if v is not None:
-                    vals[k] = v
-            s.values = vals
-        s.log = s.pub = s.hdr = s.vals = []  # free
+            vals[s.lead_bad:] = rows  # messages in reading order; the first lead_bad were bad (NaN)
+            s.values = vals[order]
+        s.log, s.pub, s.hdr, s.vals = array("q"), array("q"), array("q"), array("d")  # free
 
     def _bad(self, s: _Stream, ordinal: int, reason: str, t_ns: int, t0: int) -> None:
         if self.bad_data == "fail":
@@ -321,6 +339,20 @@ class TeleopIngest:
 
     # -- main --------------------------------------------------------------------------------------
     def episodes(self) -> list[Episode]:
+        """Every episode of the recording (a list; :meth:`iter_episodes` streams them)."""
+        return list(self.iter_episodes())
+
+    def iter_episodes(self) -> Iterator[Episode]:
+        """The recording's episodes, each built and handed out before the next one's frames are
+        decoded: memory holds one episode's frames, not the file's.
+
+        Everything that needs the whole file — message accounting, time sources, the step grid,
+        the resampling of every stream, provisional episode boundaries — comes from pass 1 over
+        timestamps and low-dim messages. Pass 2 then reads the image topics once, in the file's
+        order, decoding a *group* of steps at a time (one provisional segment and the steps
+        before it); a frame that fails to decode drops the steps that use it, and the group is
+        split into its final episodes exactly as a whole-file pass would split it.
+        """
         streams = self._check_topics()
         p1 = self._pass1(streams)
         acct = self._accounting(p1["counts"])
@@ -349,7 +381,7 @@ class TeleopIngest:
                 rt = np.asarray(same[0].times, dtype=np.int64)
             else:
                 key = self._ref_source_key()
-                if key == "hdr" and any(h is None for h in p1["ref"]["hdr"]):
+                if key == "hdr" and p1["ref"]["hdr_missing"]:
                     raise SourceError(self.uri, f"reference topic {self.m.reference.topic} has no header stamps")
                 rt = np.sort(np.asarray(p1["ref"][key], dtype=np.int64))
             steps = rt[(rt >= start) & (rt <= end)]
@@ -364,101 +396,67 @@ class TeleopIngest:
         keep = np.ones(len(steps), dtype=bool)
         for s in required:
             keep &= sels[s.name].status == sync.OK
-        # pass 2: decode only the frames that kept steps use
-        self._decode_images(streams, sels, keep, t0)
-        for s in streams.values():
-            if s.image:
-                sel = sels[s.name]
-                for k in np.flatnonzero(sel.status == sync.OK):
-                    if int(s.order[sel.i0[k]]) in s.bad:
-                        sel.status[k] = sync.BAD
-        keep = np.ones(len(steps), dtype=bool)
-        for s in required:
-            keep &= sels[s.name].status == sync.OK
-        segments, seg_report = self._segments(steps, keep, p1["marker"])
-        file_report = {
-            "uri": self.uri, "kind": self.rec.kind, "truncated": self.rec.truncated,
-            "messages": acct, "notes": self.notes, "t0_ns": t0,
-            "bad_messages": {"count": sum(len(s.bad) for s in streams.values()), "first": self.bad_list},
-        }
-        if not segments:
+        marker = p1["marker"]
+        # Provisional boundaries from the timestamps: frames that fail to decode can only drop
+        # steps, so every final episode lies inside one provisional run. Group g = the steps from
+        # the end of run g-1 to the end of run g (the last group runs to the last step).
+        runs0 = self._runs(steps, keep, marker)
+        ends = [hi for _lo, hi in runs0[:-1]] + [len(steps)]
+        bounds = list(zip([0, *ends[:-1]], ends, strict=True))
+        ahead = [self._discard(runs0[g:g + 1], keep) for g in range(len(runs0))]  # (kept, discarded) per run
+        feed = _FrameFeed(self, streams, sels, keep, bounds, t0)
+        n_done = discarded = kept = 0
+        try:
+            for g, (b0, b1) in enumerate(bounds):
+                feed.decode_group(g)
+                for s in streams.values():
+                    if s.image:
+                        sel = sels[s.name]
+                        for k in b0 + np.flatnonzero(sel.status[b0:b1] == sync.OK):
+                            if int(s.order[sel.i0[k]]) in s.bad:
+                                sel.status[k] = sync.BAD
+                keep[b0:b1] = True
+                for s in required:
+                    keep[b0:b1] &= sels[s.name].status[b0:b1] == sync.OK
+                in_group = np.zeros(len(steps), dtype=bool)
+                in_group[b0:b1] = True
+                segments, n_disc = self._discard(self._runs(steps, keep & in_group, marker), keep)
+                discarded += n_disc
+                later = ahead[g + 1:]
+                n_seg = n_done + len(segments) + sum(len(x[0]) for x in later)
+                seg_report = {"mode": self.m.segmentation.mode, "segments": n_seg,
+                              "discarded": discarded + sum(x[1] for x in later)}
+                for lo, hi in segments:
+                    kept += int(keep[lo:hi].sum())
+                    file_report = {
+                        "uri": self.uri, "kind": self.rec.kind, "truncated": self.rec.truncated,
+                        "messages": acct, "notes": list(self.notes), "t0_ns": t0,
+                        "bad_messages": {"count": sum(len(s.bad) for s in streams.values()),
+                                         "first": list(self.bad_list)},
+                    }
+                    ep = self._build(n_done, n_seg, streams, sels, steps, keep, lo, hi, t0, file_report, seg_report)
+                    n_done += 1
+                    yield ep
+                    del ep
+                feed.release(g)
+        finally:
+            feed.close()
+        if not n_done:
             reasons = self._drop_reasons(streams, sels, ~keep)
             raise SourceError(
                 self.uri, f"no episode: {int(keep.sum())} of {len(steps)} steps kept ({_fmt_reasons(reasons)})"
-                + (f"; {seg_report['discarded']} segment(s) shorter than min_steps" if seg_report["discarded"] else "")
+                + (f"; {discarded} segment(s) shorter than min_steps" if discarded else "")
             )
-        kept = int(sum(int(keep[lo:hi].sum()) for lo, hi in segments))
         if kept < 0.5 * len(steps):
             self.warnings.append(
-                f"kept {kept} of {len(steps)} grid steps ({100 * kept / len(steps):.0f}%) in {len(segments)} "
+                f"kept {kept} of {len(steps)} grid steps ({100 * kept / len(steps):.0f}%) in {n_done} "
                 f"episode(s) at rate_hz {self.m.rate_hz:g}: a required topic is slower than the grid, or its "
                 "max_age_s is tighter than its message interval (see --describe for each topic's median rate)")
-        eps = []
-        for i, (lo, hi) in enumerate(segments):
-            eps.append(self._build(i, len(segments), streams, sels, steps, keep, lo, hi, t0, file_report, seg_report))
-        return eps
 
     def _ref_source_key(self) -> str:
         return {"log": "log", "publish": "pub", "header": "hdr"}[self._ref_time_source()]
 
-    def _decode_images(self, streams: dict[str, _Stream], sels: dict[str, sync.Selection], keep: np.ndarray, t0: int) -> None:
-        need: dict[str, dict[int, list[_Stream]]] = {}
-        for s in streams.values():
-            if not s.image:
-                continue
-            sel = sels[s.name]
-            use = (sel.status == sync.OK) & keep
-            for o in np.unique(s.order[sel.i0[use]]):
-                need.setdefault(s.topic, {}).setdefault(int(o), []).append(s)
-        if not need:
-            return
-        decoders = {t: self.rec.decoder(t) for t in need}
-        counts = dict.fromkeys(need, 0)
-        # JPEG/PNG decoding releases the GIL: decode batches on a few threads.
-        import os
-        from concurrent.futures import ThreadPoolExecutor
-
-        workers = max(1, min(4, os.cpu_count() or 1))
-        batch: list[tuple[str, int, int, bytes]] = []
-
-        def work(item: tuple[str, int, int, bytes]) -> list[tuple[_Stream, np.ndarray | None, str]]:
-            topic, o, _log, data = item
-            try:
-                msg = decoders[topic](data)
-            except Exception as exc:
-                reason = f"cannot decode: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
-                return [(s, None, reason) for s in need[topic][o]]
-            res: list[tuple[_Stream, np.ndarray | None, str]] = []
-            for s in need[topic][o]:
-                try:
-                    res.append((s, decode_image(msg, s.spec.size, s.spec.resize), ""))
-                except BadImage as exc:
-                    res.append((s, None, str(exc)))
-            return res
-
-        def flush(pool: ThreadPoolExecutor) -> None:
-            for item, results in zip(batch, pool.map(work, batch), strict=True):
-                for s, img, reason in results:
-                    if img is not None:
-                        s.frames[item[1]] = img
-                    else:
-                        s.bad[item[1]] = reason
-                        self._bad(s, item[1], reason, item[2], t0)
-            batch.clear()
-
-        with ThreadPoolExecutor(workers) as pool:
-            for raw in self.rec.iter_raw(need):
-                o = counts[raw.topic]
-                counts[raw.topic] = o + 1
-                if o in need[raw.topic]:
-                    batch.append((raw.topic, o, raw.log_ns, raw.data))
-                    if len(batch) >= 16 * workers:
-                        flush(pool)
-            flush(pool)
-
-    def _segments(
-        self, steps: np.ndarray, keep: np.ndarray, marker: list[tuple[int, Any]]
-    ) -> tuple[list[tuple[int, int]], dict[str, Any]]:
+    def _runs(self, steps: np.ndarray, keep: np.ndarray, marker: list[tuple[int, Any]]) -> list[tuple[int, int]]:
         """Runs of step indices [lo, hi) forming episodes (kept steps inside them only)."""
         seg = self.m.segmentation
         kept = np.flatnonzero(keep)
@@ -489,6 +487,11 @@ class TeleopIngest:
                     inside = kept[(steps[kept] >= a) & (steps[kept] < b)]
                     if inside.size:
                         runs.append((int(inside[0]), int(inside[-1]) + 1))
+        return runs
+
+    def _discard(self, runs: list[tuple[int, int]], keep: np.ndarray) -> tuple[list[tuple[int, int]], int]:
+        """The runs that make episodes, and how many were discarded (too few or too sparse kept steps)."""
+        seg = self.m.segmentation
         out, discarded = [], 0
         for lo, hi in runs:
             n_kept = int(keep[lo:hi].sum())
@@ -497,7 +500,7 @@ class TeleopIngest:
                 discarded += 1
                 continue
             out.append((lo, hi))
-        return out, {"mode": seg.mode, "segments": len(out), "discarded": discarded}
+        return out, discarded
 
     def _drop_reasons(self, streams: dict[str, _Stream], sels: dict[str, sync.Selection], mask: np.ndarray) -> dict[str, dict[str, int]]:
         out: dict[str, dict[str, int]] = {}
@@ -528,7 +531,7 @@ class TeleopIngest:
             ok = sel.status == sync.OK
             if s.image:
                 frames = [s.frames.get(int(s.order[j])) for j in sel.i0[ok]]
-                shape = s.spec.size or next((f.shape[:2] for f in s.frames.values()), None)
+                shape = s.spec.size or s.frame_shape
                 if shape is None:
                     if s.spec.required:
                         raise SourceError(self.uri, f"stream {s.name}: no decodable frame")
@@ -638,6 +641,124 @@ class TeleopIngest:
         return (rule.otherwise if v is None else v), success, {"optimal_from": f"sidecar {side.name}"}
 
 
+class _FrameFeed:
+    """Pass 2: the image topics read once, in the file's order, decoding the frames kept steps use.
+
+    ``decode_group(g)`` reads on until every frame that group ``g``'s steps refer to is decoded
+    (frames of later groups met on the way are decoded too, so decoding follows the file's order);
+    ``release(g)`` frees the frames no later group uses. Which frames are needed (the frames the
+    kept steps of pass 1 use) and which group uses each last are known before the first read.
+    """
+
+    def __init__(
+        self, ingest: TeleopIngest, streams: dict[str, _Stream], sels: dict[str, sync.Selection], keep: np.ndarray,
+        bounds: list[tuple[int, int]], t0: int,
+    ) -> None:
+        import os
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.ingest, self.t0 = ingest, t0
+        self.need: dict[str, dict[int, list[_Stream]]] = {}  # topic -> ordinal -> streams that use it
+        self.upto: list[dict[str, int]] = [{} for _ in bounds]  # group -> topic -> last ordinal its steps refer to
+        self.free_at: list[list[tuple[_Stream, np.ndarray]]] = [[] for _ in bounds]
+        starts = np.array([b0 for b0, _ in bounds], dtype=np.int64)
+        group = np.searchsorted(starts, np.arange(len(keep)), side="right") - 1  # step -> group
+        for s in streams.values():
+            if not s.image:
+                continue
+            sel = sels[s.name]
+            use = (sel.status == sync.OK) & keep
+            ords_all = s.order[sel.i0]
+            needed = np.unique(ords_all[use])
+            if needed.size == 0:
+                continue
+            topic_need = self.need.setdefault(s.topic, {})
+            for o in needed.tolist():
+                topic_need.setdefault(o, []).append(s)
+            # the last group whose kept steps use each needed frame: free it after that group
+            last: dict[int, int] = {}
+            for k in np.flatnonzero(use):
+                last[int(ords_all[k])] = int(group[k])
+            by_group: dict[int, list[int]] = {}
+            for o, g in last.items():
+                by_group.setdefault(g, []).append(o)
+            for g, os_ in by_group.items():
+                self.free_at[g].append((s, np.asarray(os_, dtype=np.int64)))
+            # every needed frame an OK step of the group refers to (kept or not) must be decoded
+            # before the group is split: a bad frame marks all of them
+            ref = (sel.status == sync.OK) & np.isin(ords_all, needed)
+            for g, (b0, b1) in enumerate(bounds):
+                r = ords_all[b0:b1][ref[b0:b1]]
+                if r.size:
+                    u = self.upto[g]
+                    u[s.topic] = max(u.get(s.topic, -1), int(r.max()))
+        self.counts = dict.fromkeys(self.need, 0)
+        self.decoders = {t: ingest.rec.decoder(t) for t in self.need}
+        self.it = iter(ingest.rec.iter_raw(self.need)) if self.need else iter(())
+        # JPEG/PNG decoding releases the GIL: decode batches on a few threads.
+        self.workers = max(1, min(4, os.cpu_count() or 1))
+        self.pool = ThreadPoolExecutor(self.workers) if self.need else None
+        self.batch: list[tuple[str, int, int, bytes]] = []
+
+    def _work(self, item: tuple[str, int, int, bytes]) -> list[tuple[_Stream, np.ndarray | None, str]]:
+        topic, o, _log, data = item
+        try:
+            msg = self.decoders[topic](data)
+        except Exception as exc:
+            reason = f"cannot decode: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
+            return [(s, None, reason) for s in self.need[topic][o]]
+        res: list[tuple[_Stream, np.ndarray | None, str]] = []
+        for s in self.need[topic][o]:
+            try:
+                res.append((s, decode_image(msg, s.spec.size, s.spec.resize), ""))
+            except BadImage as exc:
+                res.append((s, None, str(exc)))
+        return res
+
+    def _flush(self) -> None:
+        if not self.batch:
+            return
+        assert self.pool is not None
+        for item, results in zip(self.batch, self.pool.map(self._work, self.batch), strict=True):
+            for s, img, reason in results:
+                if img is not None:
+                    s.frames[item[1]] = img
+                    if s.frame_shape is None:
+                        s.frame_shape = (int(img.shape[0]), int(img.shape[1]))
+                else:
+                    s.bad[item[1]] = reason
+                    self.ingest._bad(s, item[1], reason, item[2], self.t0)
+        self.batch.clear()
+
+    def decode_group(self, g: int) -> None:
+        want = self.upto[g]
+        while any(self.counts[t] <= o for t, o in want.items()):
+            raw = next(self.it, None)
+            if raw is None:
+                break
+            o = self.counts[raw.topic]
+            self.counts[raw.topic] = o + 1
+            if o in self.need[raw.topic]:
+                self.batch.append((raw.topic, o, raw.log_ns, raw.data))
+                if len(self.batch) >= 16 * self.workers:
+                    self._flush()
+        self._flush()
+
+    def release(self, g: int) -> None:
+        for s, ords in self.free_at[g]:
+            for o in ords.tolist():
+                s.frames.pop(o, None)
+        self.free_at[g] = []
+
+    def close(self) -> None:
+        close = getattr(self.it, "close", None)
+        if close is not None:
+            close()  # the reader's file handle
+        if self.pool is not None:
+            self.pool.shutdown(wait=True)
+            self.pool = None
+
+
 def _interp_of(spec: StreamMap, image: bool) -> str:
     return spec.interp or ("hold" if image else "linear")
 
@@ -718,9 +839,10 @@ def _gaps(steps: np.ndarray, idx: np.ndarray, rate: float | None, t0: int) -> li
 class TeleopSource(EpisodeSource):
     """One recording as an :class:`~ldp_data.sources.base.EpisodeSource`.
 
-    ``validate`` runs the cheap checks; ``iter_episodes`` builds every episode of the file before
-    yielding the first (segments are known only after sync), so a failure mid-file yields none.
-    ``episode_keys`` is one key per file for the same reason.
+    ``validate`` runs the cheap checks; ``iter_episodes`` streams: each episode is built, handed
+    out and freed before the next one's frames are decoded (:meth:`TeleopIngest.iter_episodes`).
+    A failure mid-file raises after some episodes were handed out; the ingest driver rolls the
+    whole command back. ``episode_keys`` is one key per file (segments are known only after sync).
     """
 
     def __init__(
@@ -732,7 +854,6 @@ class TeleopSource(EpisodeSource):
         self.mapping = mapping
         self.kw = {"optimal": optimal, "optimal_given": optimal_given, "bad_data": bad_data}
         self.rec = open_recording(path, kind, salvage=salvage)
-        self.last_episodes: list[Episode] = []
 
     def episode_keys(self) -> list[str]:
         return [self.path]
@@ -742,10 +863,9 @@ class TeleopSource(EpisodeSource):
 
     def iter_episodes(self) -> Iterator[Episode]:
         ingest = TeleopIngest(self.rec, self.mapping, **self.kw)  # type: ignore[arg-type]
-        self.last_episodes = ingest.episodes()
+        yield from ingest.iter_episodes()
         for w in ingest.warnings:
             self.warn(f"{self.path}: {w}")
-        yield from self.last_episodes
 
     def close(self) -> None:
         self.rec.close()
@@ -759,7 +879,7 @@ def ingest_recording(
     path: str | Path, mapping: TeleopMapping, *, kind: str = "mcap", salvage: bool = False,
     optimal: bool | None = None, optimal_given: bool = False, bad_data: str | None = None,
 ) -> list[Episode]:
-    """All episodes of one recording, fully built (nothing is yielded before the file is done)."""
+    """All episodes of one recording, as a list (:class:`TeleopSource` streams them instead)."""
     with open_recording(path, kind, salvage=salvage) as rec:
         return TeleopIngest(rec, mapping, optimal=optimal, optimal_given=optimal_given, bad_data=bad_data).episodes()
 
