@@ -58,14 +58,15 @@ class _Stream:
     topic: str
     msgtype: str
     image: bool
-    # pass 1 keeps 8 bytes per number (array('q' / 'd')), not a Python object per message
+    # Pass 1 keeps 8 bytes per number (array('q' / 'd')), not a Python object per message, and
+    # only the times it will use: log time always, publish / header time when the stream uses it.
+    # A stream's k-th sample is its topic's k-th message (its ordinal).
     log: array = field(default_factory=lambda: array("q"))
     pub: array = field(default_factory=lambda: array("q"))
     hdr: array = field(default_factory=lambda: array("q"))  # NO_STAMP where a message has none
     hdr_missing: int = 0
     vals: array = field(default_factory=lambda: array("d"))  # rows of extractor.width, NaN for a bad message
     lead_bad: int = 0  # bad messages before the first decodable one (the row width is not known yet)
-    ordinals: array = field(default_factory=lambda: array("q"))
     bad: dict[int, str] = field(default_factory=dict)  # ordinal -> reason
     extractor: Extractor | None = None
     # after pass 1
@@ -77,8 +78,57 @@ class _Stream:
     clock_offset_s: float | None = None
     non_monotonic: int = 0
     duplicates: int = 0
-    frames: dict[int, np.ndarray] = field(default_factory=dict)  # decoded frames still needed (by ordinal)
+    frames: _FrameSlab = field(default_factory=lambda: _FrameSlab())  # decoded frames still needed
     frame_shape: tuple[int, int] | None = None  # of the first frame decoded
+
+
+class _FrameSlab:
+    """Decoded frames by message ordinal, held in one array with reusable slots.
+
+    One large allocation (grown by doubling) instead of one small array per frame: freed slots
+    are reused for the next episode's frames, so memory stays at the largest episode's frame
+    count instead of creeping up with heap fragmentation over a long recording. Frames of
+    another shape (native-size images that change size) are kept aside.
+    """
+
+    def __init__(self) -> None:
+        self.slab: np.ndarray | None = None
+        self.slot: dict[int, int] = {}
+        self.free: list[int] = []
+        self.odd: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self.slot) + len(self.odd)
+
+    def put(self, o: int, img: np.ndarray) -> None:
+        if self.slab is None:
+            self.slab = np.empty((64, *img.shape), dtype=img.dtype)
+            self.free = list(range(63, -1, -1))
+        if img.shape != self.slab.shape[1:] or img.dtype != self.slab.dtype:
+            self.odd[o] = img
+            return
+        if not self.free:
+            n = len(self.slab)
+            grown = np.empty((2 * n, *self.slab.shape[1:]), dtype=self.slab.dtype)
+            grown[:n] = self.slab
+            self.slab = grown
+            self.free = list(range(2 * n - 1, n - 1, -1))
+        k = self.free.pop()
+        self.slab[k] = img
+        self.slot[o] = k
+
+    def get(self, o: int) -> np.ndarray | None:
+        k = self.slot.get(o)
+        if k is not None:
+            assert self.slab is not None
+            return self.slab[k]
+        return self.odd.get(o)
+
+    def pop(self, o: int) -> None:
+        k = self.slot.pop(o, None)
+        if k is not None:
+            self.free.append(k)
+        self.odd.pop(o, None)
 
 
 def _interp(s: _Stream) -> str:
@@ -172,6 +222,7 @@ class TeleopIngest:
         }
         if ref_topic and self._ref_time_source() == "header":
             need_decode_images.add(ref_topic)
+        want_time = {s.name: self.m.stream_time_source(s.spec) for s in streams.values()}
         for raw in self.rec.iter_raw(wanted):
             t = raw.topic
             ordinal = counts[t]
@@ -201,10 +252,11 @@ class TeleopIngest:
                 marker.append((raw.log_ns, val))
             for s in ss:
                 s.log.append(raw.log_ns)
-                s.pub.append(raw.publish_ns)
-                s.hdr.append(NO_STAMP if hdr is None else hdr)
-                s.hdr_missing += hdr is None
-                s.ordinals.append(ordinal)
+                if want_time[s.name] == "publish":
+                    s.pub.append(raw.publish_ns)
+                elif want_time[s.name] == "header":
+                    s.hdr.append(NO_STAMP if hdr is None else hdr)
+                    s.hdr_missing += hdr is None
                 if s.image:
                     if err is not None:
                         s.bad[ordinal] = err
@@ -289,7 +341,7 @@ class TeleopIngest:
         order = np.argsort(t, kind="stable")
         s.times = t[order]
         s.duplicates = int(np.sum(np.diff(s.times) == 0))
-        ords = np.asarray(s.ordinals, dtype=np.int64)[order]
+        ords = order  # sorted position -> ordinal (the k-th message of the topic is sample k)
         s.order = ords
         s.valid = np.array([o not in s.bad for o in ords], dtype=bool)
         if not s.image:
@@ -404,7 +456,7 @@ class TeleopIngest:
         ends = [hi for _lo, hi in runs0[:-1]] + [len(steps)]
         bounds = list(zip([0, *ends[:-1]], ends, strict=True))
         ahead = [self._discard(runs0[g:g + 1], keep) for g in range(len(runs0))]  # (kept, discarded) per run
-        feed = _FrameFeed(self, streams, sels, keep, bounds, t0)
+        feed = _FrameFeed(self, streams, sels, keep, bounds, runs0, t0)
         n_done = discarded = kept = 0
         try:
             for g, (b0, b1) in enumerate(bounds):
@@ -439,6 +491,7 @@ class TeleopIngest:
                     yield ep
                     del ep
                 feed.release(g)
+                _trim_heap()
         finally:
             feed.close()
         if not n_done:
@@ -641,64 +694,94 @@ class TeleopIngest:
         return (rule.otherwise if v is None else v), success, {"optimal_from": f"sidecar {side.name}"}
 
 
+def _trim_heap() -> None:
+    """Give freed heap memory back to the OS (glibc), so an episode's freed frames and buffers do
+    not stay in the process's RSS as fragments the next episode cannot reuse; a no-op elsewhere."""
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        try:
+            import ctypes
+
+            _MALLOC_TRIM = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM: Any = None
+
+
 class _FrameFeed:
     """Pass 2: the image topics read once, in the file's order, decoding the frames kept steps use.
 
     ``decode_group(g)`` reads on until every frame that group ``g``'s steps refer to is decoded
     (frames of later groups met on the way are decoded too, so decoding follows the file's order);
     ``release(g)`` frees the frames no later group uses. Which frames are needed (the frames the
-    kept steps of pass 1 use) and which group uses each last are known before the first read.
+    kept steps of pass 1 use), which of them an episode will hold (those of steps inside a
+    provisional segment; the others are decoded only to learn whether they are bad, as before
+    streaming) and which group uses each last are known before the first read (flat arrays).
     """
 
     def __init__(
         self, ingest: TeleopIngest, streams: dict[str, _Stream], sels: dict[str, sync.Selection], keep: np.ndarray,
-        bounds: list[tuple[int, int]], t0: int,
+        bounds: list[tuple[int, int]], runs: list[tuple[int, int]], t0: int,
     ) -> None:
         import os
         from concurrent.futures import ThreadPoolExecutor
 
         self.ingest, self.t0 = ingest, t0
-        self.need: dict[str, dict[int, list[_Stream]]] = {}  # topic -> ordinal -> streams that use it
+        self.topic_streams: dict[str, list[_Stream]] = {}
+        self.need_any: dict[str, np.ndarray] = {}  # topic -> (messages,) bool: decode it
+        self.need: dict[str, np.ndarray] = {}  # stream -> (messages,) bool: this stream uses it
+        self.hold: dict[str, np.ndarray] = {}  # stream -> (messages,) bool: an episode uses its pixels
         self.upto: list[dict[str, int]] = [{} for _ in bounds]  # group -> topic -> last ordinal its steps refer to
         self.free_at: list[list[tuple[_Stream, np.ndarray]]] = [[] for _ in bounds]
         starts = np.array([b0 for b0, _ in bounds], dtype=np.int64)
         group = np.searchsorted(starts, np.arange(len(keep)), side="right") - 1  # step -> group
+        in_run = np.zeros(len(keep), dtype=bool)
+        for lo, hi in runs:
+            in_run[lo:hi] = True
         for s in streams.values():
             if not s.image:
                 continue
             sel = sels[s.name]
             use = (sel.status == sync.OK) & keep
-            ords_all = s.order[sel.i0]
-            needed = np.unique(ords_all[use])
-            if needed.size == 0:
+            if not use.any():
                 continue
-            topic_need = self.need.setdefault(s.topic, {})
-            for o in needed.tolist():
-                topic_need.setdefault(o, []).append(s)
-            # the last group whose kept steps use each needed frame: free it after that group
-            last: dict[int, int] = {}
-            for k in np.flatnonzero(use):
-                last[int(ords_all[k])] = int(group[k])
-            by_group: dict[int, list[int]] = {}
-            for o, g in last.items():
-                by_group.setdefault(g, []).append(o)
-            for g, os_ in by_group.items():
-                self.free_at[g].append((s, np.asarray(os_, dtype=np.int64)))
-            # every needed frame an OK step of the group refers to (kept or not) must be decoded
+            n = len(s.order)
+            ords = s.order[sel.i0]
+            need = np.zeros(n, dtype=bool)
+            need[ords[use]] = True
+            held = use & in_run
+            hold = np.zeros(n, dtype=bool)
+            hold[ords[held]] = True
+            last = np.full(n, -1, dtype=np.int64)  # the last group whose episodes use each held frame
+            np.maximum.at(last, ords[held], group[held])
+            for g in np.unique(last[last >= 0]).tolist():
+                self.free_at[g].append((s, np.flatnonzero(last == g)))
+            # every needed frame an OK step of the group refers to (kept or not) is decoded
             # before the group is split: a bad frame marks all of them
-            ref = (sel.status == sync.OK) & np.isin(ords_all, needed)
+            ref = (sel.status == sync.OK) & need[ords]
             for g, (b0, b1) in enumerate(bounds):
-                r = ords_all[b0:b1][ref[b0:b1]]
+                r = ords[b0:b1][ref[b0:b1]]
                 if r.size:
                     u = self.upto[g]
                     u[s.topic] = max(u.get(s.topic, -1), int(r.max()))
-        self.counts = dict.fromkeys(self.need, 0)
-        self.decoders = {t: ingest.rec.decoder(t) for t in self.need}
-        self.it = iter(ingest.rec.iter_raw(self.need)) if self.need else iter(())
+            self.topic_streams.setdefault(s.topic, []).append(s)
+            self.need[s.name], self.hold[s.name] = need, hold
+            prev = self.need_any.get(s.topic)
+            self.need_any[s.topic] = need if prev is None else prev | need
+        self.counts = dict.fromkeys(self.need_any, 0)
+        self.decoders = {t: ingest.rec.decoder(t) for t in self.need_any}
+        self.it = iter(ingest.rec.iter_raw(self.need_any)) if self.need_any else iter(())
         # JPEG/PNG decoding releases the GIL: decode batches on a few threads.
         self.workers = max(1, min(4, os.cpu_count() or 1))
-        self.pool = ThreadPoolExecutor(self.workers) if self.need else None
+        self.pool = ThreadPoolExecutor(self.workers) if self.need_any else None
         self.batch: list[tuple[str, int, int, bytes]] = []
+
+    def _users(self, topic: str, o: int) -> list[_Stream]:
+        return [s for s in self.topic_streams[topic] if self.need[s.name][o]]
 
     def _work(self, item: tuple[str, int, int, bytes]) -> list[tuple[_Stream, np.ndarray | None, str]]:
         topic, o, _log, data = item
@@ -706,9 +789,9 @@ class _FrameFeed:
             msg = self.decoders[topic](data)
         except Exception as exc:
             reason = f"cannot decode: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
-            return [(s, None, reason) for s in self.need[topic][o]]
+            return [(s, None, reason) for s in self._users(topic, o)]
         res: list[tuple[_Stream, np.ndarray | None, str]] = []
-        for s in self.need[topic][o]:
+        for s in self._users(topic, o):
             try:
                 res.append((s, decode_image(msg, s.spec.size, s.spec.resize), ""))
             except BadImage as exc:
@@ -722,7 +805,8 @@ class _FrameFeed:
         for item, results in zip(self.batch, self.pool.map(self._work, self.batch), strict=True):
             for s, img, reason in results:
                 if img is not None:
-                    s.frames[item[1]] = img
+                    if self.hold[s.name][item[1]]:
+                        s.frames.put(item[1], img)
                     if s.frame_shape is None:
                         s.frame_shape = (int(img.shape[0]), int(img.shape[1]))
                 else:
@@ -738,7 +822,7 @@ class _FrameFeed:
                 break
             o = self.counts[raw.topic]
             self.counts[raw.topic] = o + 1
-            if o in self.need[raw.topic]:
+            if o < len(self.need_any[raw.topic]) and self.need_any[raw.topic][o]:
                 self.batch.append((raw.topic, o, raw.log_ns, raw.data))
                 if len(self.batch) >= 16 * self.workers:
                     self._flush()
@@ -747,7 +831,7 @@ class _FrameFeed:
     def release(self, g: int) -> None:
         for s, ords in self.free_at[g]:
             for o in ords.tolist():
-                s.frames.pop(o, None)
+                s.frames.pop(o)
         self.free_at[g] = []
 
     def close(self) -> None:
