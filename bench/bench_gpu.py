@@ -134,6 +134,8 @@ def bench_train(args: argparse.Namespace, dev: torch.device, t_start: float) -> 
                 v = {**{k: best[k] for k in ("tf32", "bf16", "cl")}, "name": f"{best['variant']}+compile",
                      "compile": True}
             row = _train_one(name, make, batches[name], v, args, dev)
+            if dev.type == "cuda":
+                torch.cuda.empty_cache()
             if base_sps is None:
                 base_sps = row["steps_per_s"]
             row["speedup_vs_fp32"] = row["steps_per_s"] / base_sps
@@ -190,11 +192,8 @@ def _train_one(name: str, make: Callable[[], torch.nn.Module], b: int, v: dict[s
            "channels_last": v["cl"], "compile": v["compile"]}
     if dev.type == "cuda":
         row["peak_mem_GiB"] = torch.cuda.max_memory_allocated(dev) / 2**30
-    del model, opt, batch
-    if dev.type == "cuda":
-        torch.cuda.empty_cache()
     _set_tf32(False)
-    return row
+    return row  # model, optimiser and batch are freed on return (the caller empties the CUDA cache)
 
 
 def _print_train(r: dict[str, Any]) -> None:

@@ -78,7 +78,7 @@ def _events(minutes: float, episode_s: float, idle_s: float) -> list[tuple[int, 
 
 
 def generate(path: Path, minutes: float, *, episode_s: float = 30.0, idle_s: float = 2.0,
-             camera: tuple[int, int] = (480, 640), fmt: str = "mcap") -> dict[str, int]:
+             camera: tuple[int, int] = (480, 640), fmt: str = "mcap", chunk_kib: int = 4096) -> dict[str, int]:
     """Write the recording with the real writers; returns the message count per topic."""
     events = _events(minutes, episode_s, idle_s)
     cams = {c: _jpegs(60, i + 1, camera) for i, c in enumerate(CAMS)}
@@ -102,7 +102,7 @@ def generate(path: Path, minutes: float, *, episode_s: float = 30.0, idle_s: flo
         ts = get_typestore(Stores.ROS2_HUMBLE)
         types = ("sensor_msgs/msg/JointState", "sensor_msgs/msg/CompressedImage", "std_msgs/msg/Bool")
         with open(path, "wb") as f:
-            w = Writer(f, chunk_size=4 * 1024 * 1024)
+            w = Writer(f, chunk_size=chunk_kib * 1024)
             sch = {t: w.register_msgdef(t, ts.generate_msgdef(t, ros_version=2)[0]) for t in types}
             for t_ns, topic, k in events:
                 mt, msg = plain(t_ns, topic, k)
@@ -110,7 +110,9 @@ def generate(path: Path, minutes: float, *, episode_s: float = 30.0, idle_s: flo
                 counts[topic] = counts.get(topic, 0) + 1
             w.finish()
         return counts
-    from rosbags.rosbag2 import StoragePlugin, Writer as BagWriter
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as BagWriter
+
     from tests.teleop_fixtures import _typestore, to_rosbags
 
     ts = _typestore()
@@ -188,7 +190,8 @@ def measure(minutes: float, tmp: Path, a: argparse.Namespace) -> dict[str, objec
     else:
         (a.keep or tmp).mkdir(parents=True, exist_ok=True)
         t = time.perf_counter()
-        counts = generate(rec, minutes, episode_s=a.episode_s, idle_s=a.idle_s, camera=a.camera, fmt=a.format)
+        counts = generate(rec, minutes, episode_s=a.episode_s, idle_s=a.idle_s, camera=a.camera, fmt=a.format,
+                          chunk_kib=a.chunk_kib)
         gen = time.perf_counter() - t
     nbytes = sum(f.stat().st_size for f in ([rec] if rec.is_file() else rec.rglob("*")))
     print(f"recording: {minutes:g} min ({a.format}), {sum(counts.values())} messages, {nbytes / 2**20:.0f} MiB, "
@@ -220,6 +223,8 @@ def main() -> None:
     ap.add_argument("--episode-s", type=float, default=30.0, help="length of each demonstration")
     ap.add_argument("--idle-s", type=float, default=2.0, help="time between demonstrations")
     ap.add_argument("--format", choices=["mcap", "rosbag2-sqlite3", "rosbag2-mcap"], default="mcap")
+    ap.add_argument("--chunk-kib", type=int, default=4096,
+                    help="MCAP chunk size (a reader holds a chunk or two: keep several chunks per recording)")
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
     ap.add_argument("--keep", type=Path, default=None,
                     help="write the recordings to this directory and keep them; a run that finds one there reuses it")

@@ -21,7 +21,14 @@ sys.path.insert(0, str(ROOT))
 
 def _cases(d: Path, shared: Path | None):
     from tests.teleop_fixtures import (
-        T0_NS, TeleopSpec, base_mapping, write_mcap, write_mcap_json, write_mcap_raw, write_rosbag1, write_rosbag2,
+        T0_NS,
+        TeleopSpec,
+        base_mapping,
+        write_mcap,
+        write_mcap_json,
+        write_mcap_raw,
+        write_rosbag1,
+        write_rosbag2,
     )
 
     recs = {
