@@ -421,19 +421,28 @@ def main() -> None:
         args.workers = [0, 1]
     env = environment(dev)
     print("environment: " + ", ".join(f"{k} {v}" for k, v in env.items()), flush=True)
-    res: dict[str, Any] = {"environment": env, "smoke": args.smoke, "train": [], "sampler": [], "latency": []}
+    res: dict[str, Any] = {"environment": env, "smoke": args.smoke, "train": [], "sampler": [], "latency": [],
+                           "complete": False}
+
+    def save() -> None:  # after every part, so a run stopped by a time limit keeps what it measured
+        if args.json:
+            res["seconds"] = time.perf_counter() - t_start
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(res, indent=2))
+
     if "train" in args.parts:
         res["train"] = bench_train(args, dev, t_start)
+        save()
     if "sampler" in args.parts:
         res["sampler"] = bench_samplers(args, dev, res["train"])
+        save()
     if "latency" in args.parts:
         res["latency"] = bench_latency(args, dev)
-    res["seconds"] = time.perf_counter() - t_start
     res["imported_distributions"] = imported_distributions()
-    print(f"done in {res['seconds']:.0f} s", flush=True)
+    res["complete"] = True
+    save()
+    print(f"done in {time.perf_counter() - t_start:.0f} s", flush=True)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(res, indent=2))
         print(f"wrote {args.json}")
 
 

@@ -102,6 +102,6 @@ set +e
 PYTHONPATH="$root:$target${PYTHONPATH:+:$PYTHONPATH}" timeout "$limit" "$py" bench/bench_gpu.py --json "$json" "${bench_args[@]}"
 rc=$?
 set -e
-[ $rc = 124 ] && fail "bench_gpu.py ran past --time-limit $limit s (partial figures above)"
+[ $rc = 124 ] && fail "bench_gpu.py ran past --time-limit $limit s (the parts it finished are in $json)"
 [ $rc = 0 ] && say "figures in $json"
 exit $rc

@@ -34,7 +34,7 @@ def test_bench_gpu_cpu_smoke_writes_every_figure(tmp_path: Path) -> None:
                            "--json", str(out)], capture_output=True, text=True, env=env, timeout=900, cwd=tmp_path)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     res = json.loads(out.read_text())
-    assert res["environment"]["device"] == "cpu" and res["smoke"] is True
+    assert res["environment"]["device"] == "cpu" and res["smoke"] is True and res["complete"] is True
     train = {(r["model"], r["variant"]): r for r in res["train"]}
     for model in ("vae", "planner", "idm"):
         assert train[(model, "fp32")]["speedup_vs_fp32"] == 1.0
