@@ -22,6 +22,13 @@ SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 """Versions this code opens: 1 (text in zarr-python's ``string`` type) read-only until migrated."""
 
+DEFAULT_IMAGE_CODEC = "zstd:3"
+DEFAULT_FRAMES_PER_CHUNK = 4
+"""Image layout of new stores: 4 consecutive frames per zstd-3 inner chunk. On real 84x84 robosuite
+renders that is 0.73x the PNG-per-frame size (one frame per chunk: 1.14x) and reads 9-step
+windows faster, for a slower random single frame (``bench/bench_layout.py``). A store records
+its layout, so stores written with another one read as before."""
+
 
 class StreamSpec(BaseModel):
     """A concatenated per-step stream ``data/<name>`` with shape ``(total_steps, *shape)``."""
@@ -74,8 +81,8 @@ class StoreInfo(BaseModel):
         default_factory=list,
         description="episode-table rows table_rows..n_episodes-1 (small columns), not yet in the column arrays",
     )
-    image_codec: str = "zstd:3"
-    frames_per_chunk: int = 1
+    image_codec: str = DEFAULT_IMAGE_CODEC
+    frames_per_chunk: int = DEFAULT_FRAMES_PER_CHUNK
     steps_per_shard: int = 256
 
 

@@ -54,15 +54,23 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         task: Annotated[str | None, typer.Option("--task", help="Task name (default: env_args.env_name).")] = None,
         tag: Annotated[list[str] | None, typer.Option("--tag", help="Extra tag for every episode (repeatable).")] = None,
         image_codec: Annotated[str, typer.Option("--image-codec", help="For a new store: zstd:N (lossless) | none (raw frames).")] = "zstd:3",
-        frames_per_chunk: Annotated[int, typer.Option("--frames-per-chunk", help="For a new store: frames per image chunk.")] = 1,
+        frames_per_chunk: Annotated[int, typer.Option(
+            "--frames-per-chunk", help="For a new store: consecutive frames per compressed image chunk (4: 0.73x PNG size "
+            "on real renders; 1: fastest random single frame, 1.14x PNG; 8: 0.65x PNG, slower random frames).")] = 4,
         state_only: Annotated[bool, typer.Option(
             "--state-only", help="Accept files without obs/ (states and actions only); default: refuse them.")] = False,
+        workers: Annotated[int, typer.Option(
+            "--workers", "-j", help="Read, decode, resize and hash episodes on: 0 this thread, 1 one reader thread, "
+            "N>=2 N processes (episodes are still appended in file order: the store is the same).")] = 1,
         json_out: JsonOpt = False,
     ) -> None:
         """Ingest robomimic HDF5 files (demos, or rollouts in robomimic format).
 
         Example: ldp-data ingest robomimic lift_image.hdf5 --store lift.zarr --image-size 64
+        Example: ldp-data ingest robomimic part_*.hdf5 --store lift.zarr --workers 2
         """
+        import functools
+
         from ldp_data.sources.base import ingest_sources, iter_factories, parse_image_size
         from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
         from ldp_data.store import Store
@@ -85,10 +93,10 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             with progress() as bar:
                 task_id = bar.add_task("ingest robomimic", total=None)
                 summary = ingest_sources(
-                    st, iter_factories([str(f) for f in files], lambda p: RobomimicSource(p, opts)),
+                    st, iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=opts)),
                     command="ingest robomimic", args=args,
                     on_total=lambda n: bar.update(task_id, total=n),
-                    on_episode=lambda ep: bar.advance(task_id),
+                    on_episode=lambda ep: bar.advance(task_id), workers=workers,
                 )
         d = summary.as_dict()
         print_warnings(d)

@@ -29,6 +29,9 @@ class EpisodeSource(ABC):
     """A file (or directory) of episodes in one format."""
 
     kind: str = "source"
+    random_access: bool = False
+    """True when :meth:`iter_episodes_at` reads only the episodes asked for (ingest workers then
+    share one file's episodes; otherwise they share whole files)."""
 
     def __enter__(self) -> EpisodeSource:
         return self
@@ -47,6 +50,15 @@ class EpisodeSource(ABC):
     @abstractmethod
     def iter_episodes(self) -> Iterator[Episode]:
         """Yield one episode at a time."""
+
+    def iter_episodes_at(self, positions: Sequence[int]) -> Iterator[Episode]:
+        """The episodes at these positions of :meth:`episode_keys` (ascending), as
+        :meth:`iter_episodes` would yield them. This default reads every episode and keeps the
+        ones asked for; a source that can seek sets :attr:`random_access` and overrides it."""
+        want = set(positions)
+        for i, ep in enumerate(self.iter_episodes()):
+            if i in want:
+                yield ep
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release file handles; safe to call twice."""
@@ -182,56 +194,74 @@ def ingest_sources(
     args: dict[str, Any],
     on_episode: Callable[[Episode], None] | None = None,
     on_total: Callable[[int], None] | None = None,
+    workers: int = 1,
 ) -> IngestSummary:
     """Validate every source, then append their episodes; on any error undo the whole command.
 
     ``sources`` are factories so each file is opened only while it is read. If the process is
     killed instead, every whole episode appended so far stays committed and a rerun skips them
     as duplicates.
+
+    ``workers``: who reads, decodes, checks and hashes episodes while this thread compresses and
+    commits them (``sources/_parallel.py``): 0 inline, 1 one reader thread, N >= 2 N processes
+    (the factories must then pickle: :func:`iter_factories` of a top-level class or
+    ``functools.partial``). Episodes are appended in source order whatever ``workers`` is, so the
+    store is the same.
     """
+    from ldp_data.sources._parallel import plan_tasks, prepared_episodes
+
+    if workers < 0:
+        raise ConfigError(f"--workers: must be 0 or more, got {workers}")
     summary = IngestSummary()
-    opened: list[EpisodeSource] = []
-    try:
-        total = 0
-        for make in sources:  # validation pass: nothing is written until every file checks out
-            with make() as src:
-                src.validate()
-                total += len(src.episode_keys())
-                for w in src.warnings:
-                    summary.warn(w)
-        if on_total:
-            on_total(total)
-        before = store.snapshot()
-        with store.operation(command, args) as op:
-            try:
-                for make in sources:
-                    with make() as src:
-                        opened.append(src)
-                        summary.files += 1
-                        for ep in src.iter_episodes():
-                            summary.episodes_seen += 1
-                            res = store.append_episode(ep)
-                            if res.duplicate:
-                                summary.duplicates.append(
-                                    {"source": f"{ep.source_uri}:{ep.source_key}", "existing_id": res.duplicate_of}
-                                )
-                            else:
-                                assert res.id is not None
-                                summary.added.append(res.id)
-                                summary.steps_added += ep.length
-                            if on_episode:
-                                on_episode(ep)
-                        for w in src.warnings:
-                            summary.warn(w)
-            except BaseException:
-                store.rollback(before)
-                raise
-            op.summary.update({k: v for k, v in summary.as_dict().items() if not k.endswith("_ids")})
-    finally:
-        for src in opened:
-            src.close()
+    counts: list[int] = []
+    seekable: list[bool] = []
+    total = 0
+    for make in sources:  # validation pass: nothing is written until every file checks out
+        with make() as src:
+            src.validate()
+            counts.append(len(src.episode_keys()))
+            seekable.append(src.random_access)
+            total += counts[-1]
+            for w in src.warnings:
+                summary.warn(w)
+    if on_total:
+        on_total(total)
+    tasks = plan_tasks(counts, seekable, workers)
+    before = store.snapshot()
+    with store.operation(command, args) as op:
+        try:
+            started: set[int] = set()
+            for s, prepared, warnings in prepared_episodes(list(sources), tasks, workers):
+                if s not in started:
+                    started.add(s)
+                    summary.files += 1
+                if prepared is None:
+                    for w in warnings:
+                        summary.warn(w)
+                    continue
+                ep = prepared.episode
+                summary.episodes_seen += 1
+                res = store.append_episode(prepared)
+                if res.duplicate:
+                    summary.duplicates.append(
+                        {"source": f"{ep.source_uri}:{ep.source_key}", "existing_id": res.duplicate_of}
+                    )
+                else:
+                    assert res.id is not None
+                    summary.added.append(res.id)
+                    summary.steps_added += ep.length
+                if on_episode:
+                    on_episode(ep)
+        except BaseException:
+            store.rollback(before)
+            raise
+        op.summary.update({k: v for k, v in summary.as_dict().items() if not k.endswith("_ids")})
     return summary
 
 
 def iter_factories(paths: Iterable[str], factory: Callable[[str], EpisodeSource]) -> list[Callable[[], EpisodeSource]]:
-    return [lambda p=p: factory(p) for p in paths]
+    """One factory per path. ``factory`` a top-level class or a ``functools.partial`` of one
+    (not a lambda) makes them picklable, as ingest worker processes need."""
+    import functools
+
+    return [functools.partial(factory, p) for p in paths]

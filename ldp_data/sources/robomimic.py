@@ -331,8 +331,13 @@ class RobomimicSource(EpisodeSource):
                 operator = f"{m.group(1)}_{m.group(2)}"
         return tags, quality, operator
 
+    random_access = True
+
     def iter_episodes(self) -> Iterator[Episode]:
-        for demo in self._demos:
+        return self.iter_episodes_at(range(len(self._demos)))
+
+    def iter_episodes_at(self, positions: Sequence[int]) -> Iterator[Episode]:
+        for demo in (self._demos[i] for i in positions):
             try:
                 yield self._read_demo(demo)
             except SourceError:

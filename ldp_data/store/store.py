@@ -48,6 +48,8 @@ from ldp_data.errors import (
     StoreFormatWarning,
 )
 from ldp_data.models import (
+    DEFAULT_FRAMES_PER_CHUNK,
+    DEFAULT_IMAGE_CODEC,
     READABLE_VERSIONS,
     SCHEMA_VERSION,
     CommitState,
@@ -165,12 +167,17 @@ class Store:
         cls,
         path: str | Path,
         *,
-        image_codec: str = "zstd:3",
-        frames_per_chunk: int = 1,
+        image_codec: str = DEFAULT_IMAGE_CODEC,
+        frames_per_chunk: int = DEFAULT_FRAMES_PER_CHUNK,
         steps_per_shard: int = 256,
         command: str = "create",
     ) -> Store:
         """Create a new, empty store at ``path`` (which must not exist, or be an empty directory).
+
+        ``image_codec``, ``frames_per_chunk`` and ``steps_per_shard`` set the layout of the image
+        streams it will get (defaults: :data:`~ldp_data.models.DEFAULT_FRAMES_PER_CHUNK` frames per
+        zstd chunk, 256 steps per shard file); the store records them, so any later reader and
+        writer follows them.
 
         Creation is atomic: the store is built in a hidden sibling directory and renamed into
         place only once its commit point is written, so a kill during creation leaves either no
@@ -180,6 +187,8 @@ class Store:
         p = Path(path)
         if p.exists() and (not p.is_dir() or any(p.iterdir())):
             raise StoreError(f"{p}: exists and is not empty; open it instead of creating it")
+        if frames_per_chunk < 1 or steps_per_shard < 1:
+            raise StoreError(f"frames_per_chunk and steps_per_shard must be at least 1, got {frames_per_chunk}, {steps_per_shard}")
         if steps_per_shard % frames_per_chunk:
             raise StoreError("steps_per_shard must be a multiple of frames_per_chunk")
         make_codec(image_codec)
@@ -500,12 +509,14 @@ class Store:
                 arr[sel] = value
             column.truncate(column.rows)  # no capacity left past the record
 
-    def append_episode(self, ep: Episode) -> AppendResult:
-        """Validate and append one episode atomically; a duplicate (same hash) adds nothing."""
+    def append_episode(self, ep: Episode | PreparedEpisode) -> AppendResult:
+        """Validate and append one episode atomically; a duplicate (same hash) adds nothing.
+
+        ``ep`` may come from :func:`prepare_episode` (run on an ingest worker: validation and
+        the content hash, the costly part that needs no store, are then already done)."""
         self._check_writable()
-        ep = _with_canonical_task(ep.without_empty_streams())
-        ep.validate()
-        digest = ep.content_hash()
+        prepared = ep if isinstance(ep, PreparedEpisode) else prepare_episode(ep)
+        ep, digest = prepared.episode, prepared.digest
         dup = self.find_hash(digest)
         if dup is not None:
             return AppendResult(id=None, duplicate=True, duplicate_of=dup)
@@ -787,6 +798,23 @@ class Store:
 
 
 _POOL: Any = None
+
+
+@dataclass(frozen=True)
+class PreparedEpisode:
+    """An episode checked and hashed, ready for :meth:`Store.append_episode`."""
+
+    episode: Episode
+    digest: str
+
+
+def prepare_episode(ep: Episode) -> PreparedEpisode:
+    """What :meth:`Store.append_episode` does before it touches the store — canonical task name,
+    zero-width streams dropped, :meth:`Episode.validate`, the content hash — so an ingest worker
+    can do it beside the writer. Raises what ``append_episode`` would."""
+    ep = _with_canonical_task(ep.without_empty_streams())
+    ep.validate()
+    return PreparedEpisode(ep, ep.content_hash())
 
 
 def _with_canonical_task(ep: Episode) -> Episode:

@@ -1,0 +1,185 @@
+"""Reading and preparing episodes beside the store's single writer, in source order.
+
+An ingest is read → decode/resize → check + hash (:func:`~ldp_data.store.store.prepare_episode`)
+→ compress + write + commit. Everything before the write needs no store, so it runs on workers
+while the writer (the calling thread) appends what they hand over, strictly in source order: the
+store comes out the same whatever the number of workers.
+
+The work is cut into *tasks*, in order: one per episode for a source that can read an episode by
+its position (:attr:`EpisodeSource.random_access`), one per file otherwise. Task ``t`` goes to
+worker ``t % n``; each worker runs its tasks in order and puts their episodes on its own bounded
+queue; the writer takes task ``t``'s episodes from queue ``t % n``. A worker is never more than
+``QUEUE_DEPTH`` episodes ahead, so memory stays bounded by a few episodes per worker, whatever
+the files' size.
+
+``workers=0`` reads inline (no threads); ``1`` reads on one thread of this process (h5py
+holds the GIL, hashing and zstd do not, so that alone overlaps reading with compressing);
+``N >= 2`` reads on N processes (spawned: nothing of the writer's state is inherited).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import multiprocessing as mp
+import pickle
+import queue
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any
+
+from ldp_data.errors import ConfigError
+
+if TYPE_CHECKING:
+    from ldp_data.sources.base import EpisodeSource
+    from ldp_data.store.store import PreparedEpisode
+
+QUEUE_DEPTH = 2
+Task = tuple[int, list[int] | None]  # (source number, episode positions or None for all)
+
+
+def plan_tasks(n_episodes: Sequence[int], random_access: Sequence[bool], workers: int) -> list[Task]:
+    """Tasks in source order: per episode where the source reads by position (and there are
+    workers to share them), else per source."""
+    tasks: list[Task] = []
+    for s, (n, ra) in enumerate(zip(n_episodes, random_access, strict=True)):
+        if ra and workers > 1:
+            tasks.extend((s, [i]) for i in range(n))
+        else:
+            tasks.append((s, None))
+    return tasks
+
+
+def _pack_error(exc: BaseException) -> tuple[str, str, str, dict[str, Any]]:
+    return (type(exc).__module__, type(exc).__qualname__, str(exc),
+            {k: v for k, v in vars(exc).items() if _picklable(v)})
+
+
+def _unpack_error(module: str, name: str, message: str, attrs: dict[str, Any]) -> BaseException:
+    """The worker's exception, rebuilt without its ``__init__`` (LdpError subclasses format their
+    message from several arguments): the same class, the same one-line message."""
+    try:
+        cls = importlib.import_module(module)
+        for part in name.split("."):
+            cls = getattr(cls, part)
+        exc = cls.__new__(cls)  # type: ignore[operator]
+        BaseException.__init__(exc, message)
+        exc.__dict__.update(attrs)
+        return exc  # type: ignore[no-any-return]
+    except Exception:  # noqa: BLE001 - an exotic exception class: keep its text
+        return RuntimeError(f"{name}: {message}")
+
+
+def _picklable(v: Any) -> bool:
+    try:
+        pickle.dumps(v)
+    except Exception:  # noqa: BLE001
+        return False
+    return True
+
+
+def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[Task], out: Any,
+             stop: Any) -> None:
+    """Run ``tasks`` in order; put ``("ep", PreparedEpisode)`` items, then ``("end", warnings)``
+    per task; on an error ``("error", packed)`` and return."""
+    from ldp_data.store.store import prepare_episode
+
+    def put(item: Any) -> bool:
+        while not stop.is_set():
+            try:
+                out.put(item, timeout=0.2)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    src: EpisodeSource | None = None
+    current = -1
+    try:
+        for s, positions in tasks:
+            if s != current:
+                if src is not None:
+                    src.close()
+                src, current = factories[s](), s
+            it = src.iter_episodes() if positions is None else src.iter_episodes_at(positions)
+            for ep in it:
+                if not put(("ep", prepare_episode(ep))):
+                    return
+            if not put(("end", list(src.warnings))):
+                return
+    except BaseException as exc:  # noqa: BLE001 - handed to the writer, which raises it
+        put(("error", _pack_error(exc)))
+    finally:
+        if src is not None:
+            src.close()
+
+
+def _process_main(factories: bytes, tasks: list[Task], out: Any, stop: Any) -> None:
+    _produce(pickle.loads(factories), tasks, out, stop)
+    if stop.is_set():  # the writer stopped listening: exit without flushing what it will not read
+        out.cancel_join_thread()
+
+
+def prepared_episodes(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task],
+                      workers: int) -> Iterator[tuple[int, PreparedEpisode | None, list[str]]]:
+    """Yield ``(source number, prepared episode, [])`` in task order, and ``(source, None,
+    warnings)`` when a task ends. Workers are stopped when the caller stops iterating."""
+    from ldp_data.store.store import prepare_episode
+
+    if workers < 0:
+        raise ConfigError(f"--workers: must be 0 or more, got {workers}")
+    if workers == 0:
+        for s, positions in tasks:
+            with factories[s]() as src:
+                for ep in (src.iter_episodes() if positions is None else src.iter_episodes_at(positions)):
+                    yield s, prepare_episode(ep), []
+                yield s, None, list(src.warnings)
+        return
+    n = min(workers, max(len(tasks), 1))
+    if n == 1:
+        stop: Any = threading.Event()
+        queues: list[Any] = [queue.Queue(maxsize=QUEUE_DEPTH)]
+        procs: list[Any] = [threading.Thread(target=_produce, args=(factories, tasks, queues[0], stop),
+                                             name="ldp-ingest-reader", daemon=True)]
+    else:
+        try:
+            blob = pickle.dumps(list(factories))
+        except Exception as exc:  # noqa: BLE001
+            raise ConfigError(f"--workers {workers}: the sources cannot be handed to worker processes "
+                              f"({type(exc).__name__}: {exc}); use --workers 1") from None
+        ctx = mp.get_context("spawn")
+        stop = ctx.Event()
+        queues = [ctx.Queue(maxsize=QUEUE_DEPTH) for _ in range(n)]
+        procs = [ctx.Process(target=_process_main, args=(blob, tasks[w::n], queues[w], stop),
+                             name=f"ldp-ingest-{w}", daemon=True) for w in range(n)]
+    for p in procs:
+        p.start()
+    try:
+        for t, (s, _) in enumerate(tasks):
+            q, proc = queues[t % n], procs[t % n]
+            while True:
+                try:
+                    kind, value = q.get(timeout=1.0)
+                except queue.Empty:
+                    if not proc.is_alive():
+                        raise RuntimeError(f"ingest worker {proc.name} ended without a result "
+                                           f"(exit code {getattr(proc, 'exitcode', None)})") from None
+                    continue
+                if kind == "ep":
+                    yield s, value, []
+                elif kind == "end":
+                    yield s, None, value
+                    break
+                else:
+                    raise _unpack_error(*value)
+    finally:
+        stop.set()
+        for q in queues:  # unblock workers waiting to put
+            with contextlib.suppress(Exception):
+                while True:
+                    q.get_nowait()
+        for p in procs:
+            p.join(timeout=5)
+            if p.is_alive() and hasattr(p, "terminate"):
+                p.terminate()
+                p.join(timeout=5)

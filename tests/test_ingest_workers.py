@@ -1,0 +1,90 @@
+"""Ingest with workers (``ingest robomimic --workers N``): the store is the same as a serial
+ingest — the same episodes in the same order with the same content hashes and bytes — and a bad
+file still fails the whole command with one line naming file, episode and field."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from ldp_data.errors import SourceFieldError
+from ldp_data.sources.base import ingest_sources, iter_factories
+from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
+from ldp_data.store import Store
+from ldp_data.testing.synthetic import write_robomimic
+
+from .helpers import assert_one_line_error, run_cli, store_fingerprint
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    d = tmp_path_factory.mktemp("workers")
+    return [write_robomimic(d / "a.hdf5", n_demos=5, length=[7, 12, 9, 3, 10], image_size=16, seed=1,
+                            masks={"train": [0, 2, 4]}),
+            write_robomimic(d / "b.hdf5", n_demos=3, length=8, image_size=16, seed=2)]
+
+
+def _ingest(files: list[Path], store: Path, workers: int, fpc: int = 4) -> dict:
+    factories = iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=RobomimicOptions()))
+    with Store.create(store, frames_per_chunk=fpc) as st:
+        return ingest_sources(st, factories, command="ingest robomimic", args={}, workers=workers).as_dict()
+
+
+def _contents(store: Path) -> tuple[list[tuple[str, str, int]], str]:
+    with Store.open(store) as st:
+        rows = [(r.source_key, r.content_hash, r.length) for r in st.episodes()]
+    return rows, store_fingerprint(store)
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_workers_give_the_serial_store(files: list[Path], tmp_path: Path, workers: int) -> None:
+    serial = _ingest(files, tmp_path / "serial.zarr", 0)
+    par = _ingest(files, tmp_path / "par.zarr", workers)
+    assert par["added"] == serial["added"] == 8 and par["steps_added"] == serial["steps_added"]
+    assert par["files"] == 2
+    rows, fp = _contents(tmp_path / "par.zarr")
+    want_rows, want_fp = _contents(tmp_path / "serial.zarr")
+    assert [r[0] for r in rows] == [f"data/demo_{i}" for i in range(5)] + [f"data/demo_{i}" for i in range(3)]
+    assert rows == want_rows
+    assert fp.split() == want_fp.split()  # provenance aside: every row, spec and committed step
+
+
+def test_workers_frames_bit_exact(files: list[Path], tmp_path: Path) -> None:
+    _ingest(files, tmp_path / "s.zarr", 2)
+    with Store.open(tmp_path / "s.zarr") as st, h5py.File(files[0]) as f:
+        for rec in st.episodes()[:5]:
+            demo = rec.source_key.split("/")[1]
+            got = st.read_episode(rec.id, ["obs/agentview_image"])["obs/agentview_image"]
+            want = np.concatenate([f["data"][demo]["obs"]["agentview_image"][()],
+                                   f["data"][demo]["next_obs"]["agentview_image"][-1:]])
+            assert np.array_equal(got, want)
+
+
+def test_a_bad_demo_in_a_worker_fails_the_whole_ingest(files: list[Path], tmp_path: Path) -> None:
+    bad = tmp_path / "bad.hdf5"
+    write_robomimic(bad, n_demos=4, length=6, image_size=16, seed=3)
+    with h5py.File(bad, "a") as f:  # a corrupt compressed image chunk: validation reads no frames, the worker does
+        frames = f["data/demo_2/obs/agentview_image"][()]
+        del f["data/demo_2/obs/agentview_image"]
+        ds = f.create_dataset("data/demo_2/obs/agentview_image", data=frames, compression="gzip", chunks=frames.shape)
+        info = ds.id.get_chunk_info(0)
+    with open(bad, "r+b") as fh:
+        fh.seek(info.byte_offset + 8)
+        fh.write(b"\xff" * 64)
+    for workers in (1, 2):
+        with pytest.raises(SourceFieldError, match=r"bad\.hdf5: data/demo_2|bad\.hdf5: demo_2: data: cannot be read"):
+            _ingest([files[1], bad], tmp_path / f"w{workers}.zarr", workers)
+        assert not (tmp_path / f"w{workers}.zarr").exists()  # a failed first ingest leaves nothing
+
+
+def test_cli_workers(files: list[Path], tmp_path: Path) -> None:
+    a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
+    run_cli("ingest", "robomimic", *map(str, files), "--store", str(a), "--workers", "2", "--json", check=True)
+    run_cli("ingest", "robomimic", *map(str, files), "--store", str(b), "--workers", "0", "--json", check=True)
+    assert _contents(a)[0] == _contents(b)[0]
+    proc = run_cli("ingest", "robomimic", str(files[0]), "--store", str(tmp_path / "c.zarr"), "--workers", "-1")
+    assert_one_line_error(proc, "--workers")

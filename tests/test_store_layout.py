@@ -1,0 +1,90 @@
+"""The default image layout (frames per zstd chunk) and stores written with another one: frames
+read back bit-exact through ldp-data, plain zarr-python and tensorstore; a store keeps the layout
+it records when a newer default differs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ldp_data.episode import Episode
+from ldp_data.errors import StoreError
+from ldp_data.models import DEFAULT_FRAMES_PER_CHUNK, DEFAULT_IMAGE_CODEC
+from ldp_data.store import Store
+from ldp_data.store._direct import supported
+
+from .test_store import make_episode
+
+IMG = "obs/agentview_image"
+
+
+def _frames(eps: list[Episode], name: str = IMG) -> np.ndarray:
+    return np.concatenate([e.streams[name] for e in eps])
+
+
+def test_default_layout_is_multi_frame_zstd_and_plain_zarr_reads_it(tmp_path: Path) -> None:
+    import zarr
+    from zarr.codecs import ShardingCodec, ZstdCodec
+
+    eps = [make_episode(n, seed=i) for i, n in enumerate((5, 1, 13, 7, 4))]  # odd lengths: chunks span episodes
+    with Store.create(tmp_path / "s.zarr") as st, st.operation("t"):
+        for e in eps:
+            st.append_episode(e)
+    st = Store.open(tmp_path / "s.zarr")
+    spec = st.stream_specs[IMG]
+    assert (spec.codec, spec.frames_per_chunk) == (DEFAULT_IMAGE_CODEC, DEFAULT_FRAMES_PER_CHUNK) == ("zstd:3", 4)
+    arr = st.array(IMG)
+    (shard,) = arr.metadata.codecs
+    assert isinstance(shard, ShardingCodec) and shard.chunk_shape[0] == 4
+    assert isinstance(list(shard.codecs)[-1], ZstdCodec) and list(shard.codecs)[-1].level == 3
+    assert supported(arr, tmp_path / "s.zarr")  # ldp-data's direct reader and appender take it
+    want = _frames(eps)
+    plain = zarr.open_array(str(tmp_path / "s.zarr" / "data" / "obs" / "agentview_image"), mode="r")
+    np.testing.assert_array_equal(plain[:], want)
+    for i in np.random.default_rng(0).permutation(len(want)):
+        np.testing.assert_array_equal(st.read_frame(IMG, int(i)), want[i])
+    for i, e in enumerate(eps):
+        np.testing.assert_array_equal(st.read_steps(i, 0, e.length, [IMG])[IMG], e.streams[IMG])
+
+
+def test_tensorstore_reads_the_default_layout(tmp_path: Path) -> None:
+    ts = pytest.importorskip("tensorstore")
+    eps = [make_episode(n, seed=i) for i, n in enumerate((6, 3, 9))]
+    with Store.create(tmp_path / "s.zarr") as st, st.operation("t"):
+        for e in eps:
+            st.append_episode(e)
+    arr = ts.open({"driver": "zarr3", "kvstore": {"driver": "file", "path": str(tmp_path / "s.zarr" / "data" / "obs" / "agentview_image")}},
+                  open=True).result()
+    np.testing.assert_array_equal(arr.read().result(), _frames(eps))
+
+
+@pytest.mark.parametrize("fpc", [1, 8])
+def test_a_store_keeps_the_layout_it_records(tmp_path: Path, fpc: int) -> None:
+    """A store written with another layout (1: the default before frames were grouped by 4) reads and grows with its
+    own, also for an image stream that first appears later."""
+    p = tmp_path / "s.zarr"
+    first = [make_episode(n, seed=i) for i, n in enumerate((5, 3))]
+    with Store.create(p, frames_per_chunk=fpc, steps_per_shard=max(256, fpc)) as st, st.operation("t"):
+        for e in first:
+            st.append_episode(e)
+    later = make_episode(6, seed=7)
+    later.streams["obs/wrist_image"] = np.random.default_rng(1).integers(0, 256, (6, 16, 16, 3), dtype=np.uint8)
+    with Store.open(p, mode="a") as st, st.operation("t"):
+        st.append_episode(later)
+    st = Store.open(p)
+    for name in (IMG, "obs/wrist_image"):
+        assert st.stream_specs[name].frames_per_chunk == fpc
+        assert st.array(name).metadata.codecs[0].chunk_shape[0] == fpc
+    np.testing.assert_array_equal(st.array(IMG)[:], _frames([*first, later]))
+    np.testing.assert_array_equal(st.read_episode(2, ["obs/wrist_image"])["obs/wrist_image"], later.streams["obs/wrist_image"])
+    assert not st.read_steps(0, 0, 5, ["obs/wrist_image"])["obs/wrist_image"].any()  # fill where it lacks the camera
+
+
+def test_bad_layout_options_are_one_line_errors(tmp_path: Path) -> None:
+    with pytest.raises(StoreError, match="at least 1"):
+        Store.create(tmp_path / "a.zarr", frames_per_chunk=0)
+    with pytest.raises(StoreError, match="multiple of frames_per_chunk"):
+        Store.create(tmp_path / "b.zarr", frames_per_chunk=3, steps_per_shard=256)
+    assert not (tmp_path / "a.zarr").exists() and not (tmp_path / "b.zarr").exists()
