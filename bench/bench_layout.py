@@ -31,6 +31,7 @@ Candidates are interleaved and repeated (``--reps``, rotating order); medians ar
 from __future__ import annotations
 
 import argparse
+import functools
 import io
 import json
 import os
@@ -298,7 +299,7 @@ def ingest_child(srcs: list[str], store: str, layout: dict) -> None:
     t = time.perf_counter()
     with Store.create(store, **kw) as st:
         extra = {"workers": layout["workers"]} if "workers" in layout else {}
-        s = ingest_sources(st, iter_factories(srcs, lambda p: RobomimicSource(p, RobomimicOptions())),
+        s = ingest_sources(st, iter_factories(srcs, functools.partial(RobomimicSource, options=RobomimicOptions())),
                            command="bench", args={}, **extra)
     print(json.dumps({"seconds": time.perf_counter() - t, "steps": s.steps_added,
                       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
@@ -346,6 +347,8 @@ def zarr_reads_back(store: Path, src: Path, cams: list[str]) -> bool:
     """Plain zarr-python (no ldp-data code) reads the first and last demo's frames bit-exact."""
     import zarr
 
+    if "ldp_data.zstd_dict" in (store / "data" / "obs" / f"{cams[0]}_image" / "zarr.json").read_text():
+        import ldp_data.store.zstd_dict  # noqa: F401 - the optional layout: zarr-python needs its codec registered
     root = zarr.open_group(str(store), mode="r")
     ends = root["meta/episode_ends"][:]
     with h5py.File(src, "r") as f:
@@ -368,7 +371,7 @@ def store_layouts(quick: bool) -> dict[str, dict]:
     layouts = {f"default ({default['image_codec']} fpc{default['frames_per_chunk']})": default}
     if quick:
         return layouts
-    for codec, fpc in (("zstd:3", 1), ("zstd:3", 2), ("zstd:3", 4), ("zstd:3", 8), ("zstd:1", 8)):
+    for codec, fpc in (("zstd:3", 1), ("zstd:3", 2), ("zstd:3", 4), ("zstd:3", 8), ("zstd:1", 8), ("zstd-dict:3", 1)):
         if (codec, fpc) != (default["image_codec"], default["frames_per_chunk"]):
             layouts[f"{codec} fpc{fpc}"] = {"image_codec": codec, "frames_per_chunk": fpc}
     return layouts

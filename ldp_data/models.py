@@ -43,7 +43,8 @@ class StreamSpec(BaseModel):
     rate_hz: float | None = None
     source: str | None = Field(default=None, description="where the first episode's stream came from")
     resize: str | None = Field(default=None, description="resize filter applied on ingest, if any")
-    codec: str = Field(description="compression codec, e.g. 'zstd:3' or 'blosc-lz4:5'")
+    codec: str = Field(description="compression codec, e.g. 'zstd:3', 'none', 'blosc-lz4:5', or 'zstd-dict:3' (zstd "
+                                   "with a dictionary in the array's metadata: the optional codec ldp_data.zstd_dict)")
     frames_per_chunk: int = Field(default=1, description="steps per inner chunk")
     steps_per_shard: int | None = Field(default=None, description="steps per shard file (images)")
     derived_from: dict[str, Any] | None = Field(

@@ -28,6 +28,12 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
             write_robomimic(d / "b.hdf5", n_demos=3, length=8, image_size=16, seed=2)]
 
 
+@pytest.fixture(scope="module")
+def serial(files: list[Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, tuple[list[tuple[str, str, int]], str]]:
+    store = tmp_path_factory.mktemp("serial") / "serial.zarr"
+    return _ingest(files, store, 0), _contents(store)
+
+
 def _ingest(files: list[Path], store: Path, workers: int, fpc: int = 4) -> dict:
     factories = iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=RobomimicOptions()))
     with Store.create(store, frames_per_chunk=fpc) as st:
@@ -40,17 +46,17 @@ def _contents(store: Path) -> tuple[list[tuple[str, str, int]], str]:
     return rows, store_fingerprint(store)
 
 
-@pytest.mark.parametrize("workers", [1, 2, 3])
-def test_workers_give_the_serial_store(files: list[Path], tmp_path: Path, workers: int) -> None:
-    serial = _ingest(files, tmp_path / "serial.zarr", 0)
+@pytest.mark.parametrize("workers", [1, 3])
+def test_workers_give_the_serial_store(files: list[Path], serial: tuple, tmp_path: Path, workers: int) -> None:
+    """1: one reader thread; 3: three processes sharing 8 demos of 2 files (uneven on purpose)."""
+    summary, (want_rows, want_fp) = serial
     par = _ingest(files, tmp_path / "par.zarr", workers)
-    assert par["added"] == serial["added"] == 8 and par["steps_added"] == serial["steps_added"]
+    assert par["added"] == summary["added"] == 8 and par["steps_added"] == summary["steps_added"]
     assert par["files"] == 2
     rows, fp = _contents(tmp_path / "par.zarr")
-    want_rows, want_fp = _contents(tmp_path / "serial.zarr")
     assert [r[0] for r in rows] == [f"data/demo_{i}" for i in range(5)] + [f"data/demo_{i}" for i in range(3)]
     assert rows == want_rows
-    assert fp.split() == want_fp.split()  # provenance aside: every row, spec and committed step
+    assert fp == want_fp  # every record, spec and committed step of every stream
 
 
 def test_workers_frames_bit_exact(files: list[Path], tmp_path: Path) -> None:
@@ -81,10 +87,10 @@ def test_a_bad_demo_in_a_worker_fails_the_whole_ingest(files: list[Path], tmp_pa
         assert not (tmp_path / f"w{workers}.zarr").exists()  # a failed first ingest leaves nothing
 
 
-def test_cli_workers(files: list[Path], tmp_path: Path) -> None:
-    a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
-    run_cli("ingest", "robomimic", *map(str, files), "--store", str(a), "--workers", "2", "--json", check=True)
-    run_cli("ingest", "robomimic", *map(str, files), "--store", str(b), "--workers", "0", "--json", check=True)
-    assert _contents(a)[0] == _contents(b)[0]
+def test_cli_workers(files: list[Path], serial: tuple, tmp_path: Path) -> None:
+    a = tmp_path / "a.zarr"
+    proc = run_cli("ingest", "robomimic", *map(str, files), "--store", str(a), "--workers", "2", "--json", check=True)
+    assert '"added": 8' in proc.stdout
+    assert _contents(a)[0] == serial[1][0]  # the CLI's options are the defaults _ingest uses
     proc = run_cli("ingest", "robomimic", str(files[0]), "--store", str(tmp_path / "c.zarr"), "--workers", "-1")
     assert_one_line_error(proc, "--workers")

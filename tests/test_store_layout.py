@@ -88,3 +88,50 @@ def test_bad_layout_options_are_one_line_errors(tmp_path: Path) -> None:
     with pytest.raises(StoreError, match="multiple of frames_per_chunk"):
         Store.create(tmp_path / "b.zarr", frames_per_chunk=3, steps_per_shard=256)
     assert not (tmp_path / "a.zarr").exists() and not (tmp_path / "b.zarr").exists()
+
+
+def test_dictionary_layout_is_bit_exact_smaller_and_readable_with_the_codec_registered(tmp_path: Path) -> None:
+    """``--image-codec zstd-dict:3``: one frame per chunk, a dictionary trained on the first
+    episode in the array's metadata; ldp-data's direct path writes the bytes zarr-python's
+    codec pipeline reads (with ``ldp_data.store.zstd_dict`` imported), and it is smaller than
+    plain one-frame zstd on frames that share a scene."""
+    import json
+    import subprocess
+    import sys
+
+    rng = np.random.default_rng(0)
+    scene = rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)  # a fixed scene, a small moving object
+
+    def episode(n: int, seed: int) -> Episode:
+        fr = np.repeat(scene[None], n, axis=0)
+        for t in range(n):
+            y = (seed * 3 + t) % 24
+            fr[t, y : y + 6, 4:10] = 255 - fr[t, y : y + 6, 4:10]
+        return Episode(streams={IMG: fr, "action": rng.uniform(-1, 1, (n, 2)).astype(np.float32)},
+                       source_kind="t", source_uri="m", source_key=f"e{seed}")
+
+    eps = [episode(n, i) for i, n in enumerate((20, 3, 11))]
+    sizes = {}
+    for codec in ("zstd-dict:3", "zstd:3"):
+        p = tmp_path / f"{codec.replace(':', '')}.zarr"
+        with Store.create(p, image_codec=codec, frames_per_chunk=1) as st, st.operation("t"):
+            for e in eps[:2]:
+                st.append_episode(e)
+        with Store.open(p, mode="a") as st, st.operation("t"):  # reopen: the dictionary comes from the metadata
+            st.append_episode(eps[2])
+        st = Store.open(p)
+        assert supported(st.array(IMG), p)
+        want = _frames(eps)
+        for i in range(len(want)):
+            np.testing.assert_array_equal(st.read_frame(IMG, i), want[i])
+        sizes[codec] = sum(f.stat().st_size for f in (p / "data" / "obs" / "agentview_image" / "c").rglob("*") if f.is_file())
+    meta = json.loads((tmp_path / "zstd-dict3.zarr" / "data" / "obs" / "agentview_image" / "zarr.json").read_text())
+    assert meta["codecs"][0]["configuration"]["codecs"][1]["name"] == "ldp_data.zstd_dict"
+    assert sizes["zstd-dict:3"] < 0.5 * sizes["zstd:3"], sizes
+    code = ("import sys, numpy as np, zarr, ldp_data.store.zstd_dict\n"
+            f"a = zarr.open_array({str(tmp_path / 'zstd-dict3.zarr' / 'data' / 'obs' / 'agentview_image')!r}, mode='r')\n"
+            "np.save(sys.stdout.buffer, a[:])\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, check=True)
+    import io
+
+    np.testing.assert_array_equal(np.load(io.BytesIO(proc.stdout)), _frames(eps))

@@ -53,7 +53,10 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         no_final_obs: Annotated[bool, typer.Option("--no-final-obs", help="Do not append next_obs[-1] as a final row.")] = False,
         task: Annotated[str | None, typer.Option("--task", help="Task name (default: env_args.env_name).")] = None,
         tag: Annotated[list[str] | None, typer.Option("--tag", help="Extra tag for every episode (repeatable).")] = None,
-        image_codec: Annotated[str, typer.Option("--image-codec", help="For a new store: zstd:N (lossless) | none (raw frames).")] = "zstd:3",
+        image_codec: Annotated[str, typer.Option(
+            "--image-codec", help="For a new store: zstd:N (lossless) | none (raw frames) | zstd-dict:N (zstd with a "
+            "dictionary per camera, best with --frames-per-chunk 1; zarr-python reads it only with ldp_data's codec: "
+            "docs/store-format.md).")] = "zstd:3",
         frames_per_chunk: Annotated[int, typer.Option(
             "--frames-per-chunk", help="For a new store: consecutive frames per compressed image chunk (4: 0.73x PNG size "
             "on real renders; 1: fastest random single frame, 1.14x PNG; 8: 0.65x PNG, slower random frames).")] = 4,

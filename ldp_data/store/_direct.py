@@ -10,7 +10,8 @@ same bytes directly: an appender keeps the open chunk (or shard) of its array in
 chunk is compressed once per append and written with one atomic file replace; a reader keeps
 shard indexes cached and fetches one inner chunk with one ``pread``.
 
-Only local stores whose arrays have exactly these codec chains take this path
+The optional ``ldp_data.zstd_dict`` codec (``zstd_dict.py``: zstd with a dictionary) takes the
+place of ``zstd`` the same way. Only local stores whose arrays have exactly these codec chains take this path
 (:func:`supported`); anything else goes through zarr.
 """
 
@@ -34,7 +35,9 @@ def _bytes_ok(codec: object) -> bool:
 
 
 def _zstd_ok(codec: object) -> bool:
-    return isinstance(codec, ZstdCodec) and not codec.checksum
+    from ldp_data.store.zstd_dict import ZstdDictCodec
+
+    return (isinstance(codec, ZstdCodec) and not codec.checksum) or isinstance(codec, ZstdDictCodec)
 
 
 def supported(arr: zarr.Array, local_root: Path | None) -> bool:
@@ -85,6 +88,8 @@ class _Layout:
         self._ndim = arr.ndim
         self._cctx = zstandard.ZstdCompressor(level=level) if level is not None else None  # standard zstd frames
         self._dctx = zstandard.ZstdDecompressor() if level is not None else None
+        if len(chain) == 2 and hasattr(chain[1], "dictionary"):  # ldp_data.zstd_dict: the same frames, with its dictionary
+            self._cctx, self._dctx = chain[1].compressor(), chain[1].decompressor()  # type: ignore[attr-defined]
 
     def file_for(self, k: int) -> Path:
         return self.dir / self._sep.join(["c", str(k)] + ["0"] * (self._ndim - 1))

@@ -74,9 +74,11 @@ def _now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
 
-def make_codec(spec: str) -> Any:
+def make_codec(spec: str, sample: np.ndarray | None = None) -> Any:
     """``'zstd:3'``, ``'blosc-lz4:5'``, ``'blosc-zstd:3'`` → a zarr v3 bytes-to-bytes codec;
-    ``'none'`` → no compression (raw frames: the fastest random reads, the largest store)."""
+    ``'none'`` → no compression (raw frames: the fastest random reads, the largest store);
+    ``'zstd-dict:3'`` → zstd with a dictionary trained on ``sample`` (the stream's first rows;
+    ``store/zstd_dict.py``: not a zarr core codec, so optional)."""
     name, _, level_s = spec.partition(":")
     if name == "none":
         return None
@@ -86,9 +88,13 @@ def make_codec(spec: str) -> Any:
         raise StoreError(f"codec '{spec}': the level must be an integer") from None
     if name == "zstd":
         return ZstdCodec(level=level)
+    if name == "zstd-dict":
+        from ldp_data.store.zstd_dict import ZstdDictCodec, train
+
+        return ZstdDictCodec(level=level, dictionary=train(sample, level) if sample is not None else b"\0" * 8)
     if name.startswith("blosc-"):
         return BloscCodec(cname=name[6:], clevel=level, shuffle="noshuffle")
-    raise StoreError(f"unknown codec '{spec}' (use zstd:N, none, blosc-lz4:N or blosc-zstd:N)")
+    raise StoreError(f"unknown codec '{spec}' (use zstd:N, zstd-dict:N, none, blosc-lz4:N or blosc-zstd:N)")
 
 
 def lowdim_chunk_rows(spec: StreamSpec) -> int:
@@ -685,7 +691,7 @@ class Store:
         n = self.info.commit.n_steps
         shape = (n, *spec.shape)
         fill = _fill_for(np.dtype(spec.dtype))
-        codec = make_codec(spec.codec)
+        codec = make_codec(spec.codec, sample)
         if spec.kind == "image":
             chunks = (spec.frames_per_chunk, *spec.shape)
             shards = (spec.steps_per_shard or spec.frames_per_chunk, *spec.shape)
