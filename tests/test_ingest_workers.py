@@ -87,6 +87,7 @@ def test_a_bad_demo_in_a_worker_fails_the_whole_ingest(files: list[Path], tmp_pa
         assert not (tmp_path / f"w{workers}.zarr").exists()  # a failed first ingest leaves nothing
 
 
+@pytest.mark.slow
 def test_cli_workers(files: list[Path], serial: tuple, tmp_path: Path) -> None:
     a = tmp_path / "a.zarr"
     proc = run_cli("ingest", "robomimic", *map(str, files), "--store", str(a), "--workers", "2", "--json", check=True)
@@ -94,3 +95,32 @@ def test_cli_workers(files: list[Path], serial: tuple, tmp_path: Path) -> None:
     assert _contents(a)[0] == serial[1][0]  # the CLI's options are the defaults _ingest uses
     proc = run_cli("ingest", "robomimic", str(files[0]), "--store", str(tmp_path / "c.zarr"), "--workers", "-1")
     assert_one_line_error(proc, "--workers")
+
+
+@pytest.mark.slow
+def test_aloha_workers_one_file_each(tmp_path: Path) -> None:
+    """ALOHA keeps one episode per file: workers share the files; a JPEG that fails to decode in
+    a worker process is still one line naming file and field, and the store is left as it was."""
+    from ldp_data.sources.aloha import AlohaOptions, AlohaSource
+    from ldp_data.testing.aloha import write_act_episode_file
+
+    d = tmp_path / "eps"
+    d.mkdir()
+    for i in range(3):
+        write_act_episode_file(d / f"episode_{i}.hdf5", length=5 + i, cameras=("cam_high",), compress=True, sim=False, seed=i)
+    factories = iter_factories([str(d / f"episode_{i}.hdf5") for i in range(3)],
+                               functools.partial(AlohaSource, options=AlohaOptions(image_size=(16, 16))))
+    got = {}
+    for w in (0, 2):
+        with Store.create(tmp_path / f"w{w}.zarr") as st:
+            ingest_sources(st, factories, command="ingest aloha", args={}, workers=w)
+        got[w] = _contents(tmp_path / f"w{w}.zarr")
+    assert got[0] == got[2] and len(got[0][0]) == 3
+    with h5py.File(d / "episode_2.hdf5", "a") as f:  # as test_aloha_source's corrupt-jpeg case
+        ds = f["/observations/images/cam_high"]
+        row = ds[3]
+        row[2:200] = 0x5A  # the start marker stays; the headers after it are garbage
+        ds[3] = row
+    proc = run_cli("ingest", "aloha", str(d), "--store", str(tmp_path / "w0.zarr"), "--image-size", "16", "--workers", "2")
+    assert_one_line_error(proc, "episode_2.hdf5", "/observations/images/cam_high: row 3: cannot decode JPEG")
+    assert _contents(tmp_path / "w0.zarr") == got[0]

@@ -70,6 +70,9 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         image_codec: Annotated[
             str, typer.Option("--image-codec", help="For a new store: zstd:N | blosc-lz4:N.")
         ] = "zstd:3",
+        workers: Annotated[int, typer.Option(
+            "--workers", "-j", help="Read, decode (JPEG), resize and hash episodes on: 0 this thread, 1 one reader "
+            "thread, N>=2 N processes, one file each (episodes are still appended in file order).")] = 1,
         json_out: JsonOpt = False,
     ) -> None:
         """Ingest ACT/ALOHA episode_N.hdf5 files (sim, or real with JPEG-compressed cameras).
@@ -77,7 +80,10 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         Every file is checked before anything is written; on any error the store is left as it was.
 
         Example: ldp-data ingest aloha data/sim_transfer_cube_scripted --store aloha.zarr --cameras top --image-size 64
+        Example: ldp-data ingest aloha data/real_episodes --store aloha.zarr --workers 2
         """
+        import functools
+
         from ldp_data.sources.aloha import AlohaOptions, AlohaSource, episode_files
         from ldp_data.sources.base import ingest_sources, iter_factories, parse_image_size
         from ldp_data.store import Store
@@ -98,10 +104,11 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
                 tid = bar.add_task("ingest aloha", total=len(files))
                 summary = ingest_sources(
                     st,
-                    iter_factories(files, lambda p: AlohaSource(p, opts)),
+                    iter_factories(files, functools.partial(AlohaSource, options=opts)),
                     command="ingest aloha",
                     args=args,
                     on_episode=lambda ep: bar.advance(tid),
+                    workers=workers,
                 )
         d = summary.as_dict()
         print_warnings(d)
