@@ -391,7 +391,7 @@ def main() -> None:
     args = ap.parse_args()
     global OUT
     if args.smoke:
-        args.reps, args.reads, args.sample_steps, args.workers = 1, 20, 100, [0, 2]
+        args.reps, args.reads, args.sample_steps, args.workers = 1, 20, 100, [1, 2]
         OUT = Path(tempfile.mkdtemp(prefix="bench_layout_"))
     OUT.mkdir(parents=True, exist_ok=True)
     say = (lambda *a: print(*a, file=sys.stderr)) if args.json else print

@@ -23,11 +23,13 @@ READABLE_VERSIONS = (1, 2)
 """Versions this code opens: 1 (text in zarr-python's ``string`` type) read-only until migrated."""
 
 DEFAULT_IMAGE_CODEC = "zstd:3"
-DEFAULT_FRAMES_PER_CHUNK = 4
-"""Image layout of new stores: 4 consecutive frames per zstd-3 inner chunk. On real 84x84 robosuite
-renders that is 0.73x the PNG-per-frame size (one frame per chunk: 1.14x) and reads 9-step
-windows faster, for a slower random single frame (``bench/bench_layout.py``). A store records
-its layout, so stores written with another one read as before."""
+DEFAULT_FRAMES_PER_CHUNK = 1
+"""Image layout of new stores: one frame per zstd-3 inner chunk (zarr core codecs only). Measured
+on real 84x84 robosuite renders (``bench/bench_layout.py``, docs/store-format.md#choosing-an-image-layout):
+4 frames per chunk is 0.74x the PNG-per-frame size instead of 1.16x and reads 9-step windows
+1.55x faster, but random single steps 0.29x as fast; no zarr-core layout met both the size and
+the access goal. The optional ``zstd-dict:3`` codec (one frame per chunk with a per-camera
+dictionary) is 0.66x PNG at 0.78x the random-step rate and 1.07x the window rate."""
 
 
 class StreamSpec(BaseModel):

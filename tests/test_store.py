@@ -60,11 +60,11 @@ def test_round_trip_and_slices(store_path: Path) -> None:
         st.read_steps(0, 3, 9)
 
 
-def test_images_are_sharded_four_frames_per_chunk(store_path: Path) -> None:
+def test_images_are_sharded_one_frame_per_chunk(store_path: Path) -> None:
     with Store.create(store_path, steps_per_shard=8) as st, st.operation("test"):
         st.append_episode(make_episode(20, seed=0))
         arr = st.array("obs/agentview_image")
-        assert arr.chunks == (4, 16, 16, 3)  # the default layout (tests/test_store_layout.py)
+        assert arr.chunks == (1, 16, 16, 3)
         assert arr.shards == (8, 16, 16, 3)
     shard_files = [p for p in (store_path / "data" / "obs" / "agentview_image" / "c").rglob("*") if p.is_file()]
     assert len(shard_files) == 3  # 20 frames in shards of 8: three files, not twenty

@@ -1,6 +1,6 @@
-"""The default image layout (frames per zstd chunk) and stores written with another one: frames
-read back bit-exact through ldp-data, plain zarr-python and tensorstore; a store keeps the layout
-it records when a newer default differs."""
+"""Image layouts (frames per zstd chunk, the optional dictionary codec): frames read back
+bit-exact through ldp-data, plain zarr-python and tensorstore; a store keeps the layout it records
+whatever the defaults of the code writing to it."""
 
 from __future__ import annotations
 
@@ -24,20 +24,26 @@ def _frames(eps: list[Episode], name: str = IMG) -> np.ndarray:
     return np.concatenate([e.streams[name] for e in eps])
 
 
-def test_default_layout_is_multi_frame_zstd_and_plain_zarr_reads_it(tmp_path: Path) -> None:
+@pytest.mark.parametrize("fpc", [None, 4])
+def test_layouts_plain_zarr_reads_bit_exact(tmp_path: Path, fpc: int | None) -> None:
+    """The default (one frame per zstd-3 chunk) and multi-frame chunks, whose chunks run across
+    episode boundaries: ldp-data's direct path writes what plain zarr-python reads."""
     import zarr
     from zarr.codecs import ShardingCodec, ZstdCodec
 
     eps = [make_episode(n, seed=i) for i, n in enumerate((5, 1, 13, 7, 4))]  # odd lengths: chunks span episodes
-    with Store.create(tmp_path / "s.zarr") as st, st.operation("t"):
+    kw = {} if fpc is None else {"frames_per_chunk": fpc}
+    with Store.create(tmp_path / "s.zarr", **kw) as st, st.operation("t"):
         for e in eps:
             st.append_episode(e)
     st = Store.open(tmp_path / "s.zarr")
     spec = st.stream_specs[IMG]
-    assert (spec.codec, spec.frames_per_chunk) == (DEFAULT_IMAGE_CODEC, DEFAULT_FRAMES_PER_CHUNK) == ("zstd:3", 4)
+    want_fpc = DEFAULT_FRAMES_PER_CHUNK if fpc is None else fpc
+    assert (spec.codec, spec.frames_per_chunk) == (DEFAULT_IMAGE_CODEC, want_fpc)
+    assert (DEFAULT_IMAGE_CODEC, DEFAULT_FRAMES_PER_CHUNK) == ("zstd:3", 1)
     arr = st.array(IMG)
     (shard,) = arr.metadata.codecs
-    assert isinstance(shard, ShardingCodec) and shard.chunk_shape[0] == 4
+    assert isinstance(shard, ShardingCodec) and shard.chunk_shape[0] == want_fpc
     assert isinstance(list(shard.codecs)[-1], ZstdCodec) and list(shard.codecs)[-1].level == 3
     assert supported(arr, tmp_path / "s.zarr")  # ldp-data's direct reader and appender take it
     want = _frames(eps)
@@ -49,10 +55,12 @@ def test_default_layout_is_multi_frame_zstd_and_plain_zarr_reads_it(tmp_path: Pa
         np.testing.assert_array_equal(st.read_steps(i, 0, e.length, [IMG])[IMG], e.streams[IMG])
 
 
-def test_tensorstore_reads_the_default_layout(tmp_path: Path) -> None:
+def test_tensorstore_reads_multi_frame_chunks(tmp_path: Path) -> None:
+    """tests/test_store_format.py reads every array of a default store with tensorstore; this is
+    the 4-frame layout (zarr core codecs too)."""
     ts = pytest.importorskip("tensorstore")
     eps = [make_episode(n, seed=i) for i, n in enumerate((6, 3, 9))]
-    with Store.create(tmp_path / "s.zarr") as st, st.operation("t"):
+    with Store.create(tmp_path / "s.zarr", frames_per_chunk=4) as st, st.operation("t"):
         for e in eps:
             st.append_episode(e)
     arr = ts.open({"driver": "zarr3", "kvstore": {"driver": "file", "path": str(tmp_path / "s.zarr" / "data" / "obs" / "agentview_image")}},
@@ -60,10 +68,10 @@ def test_tensorstore_reads_the_default_layout(tmp_path: Path) -> None:
     np.testing.assert_array_equal(arr.read().result(), _frames(eps))
 
 
-@pytest.mark.parametrize("fpc", [1, 8])
+@pytest.mark.parametrize("fpc", [4, 8])
 def test_a_store_keeps_the_layout_it_records(tmp_path: Path, fpc: int) -> None:
-    """A store written with another layout (1: the default before frames were grouped by 4) reads and grows with its
-    own, also for an image stream that first appears later."""
+    """A store created with another layout than the default reads and grows with its own, also
+    for an image stream that first appears later."""
     p = tmp_path / "s.zarr"
     first = [make_episode(n, seed=i) for i, n in enumerate((5, 3))]
     with Store.create(p, frames_per_chunk=fpc, steps_per_shard=max(256, fpc)) as st, st.operation("t"):

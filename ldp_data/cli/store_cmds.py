@@ -58,8 +58,8 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             "dictionary per camera, best with --frames-per-chunk 1; zarr-python reads it only with ldp_data's codec: "
             "docs/store-format.md).")] = "zstd:3",
         frames_per_chunk: Annotated[int, typer.Option(
-            "--frames-per-chunk", help="For a new store: consecutive frames per compressed image chunk (4: 0.73x PNG size "
-            "on real renders; 1: fastest random single frame, 1.14x PNG; 8: 0.65x PNG, slower random frames).")] = 4,
+            "--frames-per-chunk", help="For a new store: consecutive frames per compressed image chunk (1: fastest random "
+            "frames, 1.16x PNG size on real renders; 4: 0.74x PNG, faster 9-step windows, random frames 3.5x slower).")] = 1,
         state_only: Annotated[bool, typer.Option(
             "--state-only", help="Accept files without obs/ (states and actions only); default: refuse them.")] = False,
         workers: Annotated[int, typer.Option(

@@ -108,7 +108,7 @@ def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[T
             if not put(("end", list(src.warnings))):
                 return
     except BaseException as exc:  # noqa: BLE001 - handed to the writer, which raises it
-        put(("error", _pack_error(exc)))
+        put(("error", exc if isinstance(out, queue.Queue) else _pack_error(exc)))  # a thread: the exception itself
     finally:
         if src is not None:
             src.close()
@@ -171,7 +171,7 @@ def prepared_episodes(factories: Sequence[Callable[[], EpisodeSource]], tasks: l
                     yield s, None, value
                     break
                 else:
-                    raise _unpack_error(*value)
+                    raise value if isinstance(value, BaseException) else _unpack_error(*value)
     finally:
         stop.set()
         for q in queues:  # unblock workers waiting to put
