@@ -302,7 +302,8 @@ def ingest_child(srcs: list[str], store: str, layout: dict) -> None:
         s = ingest_sources(st, iter_factories(srcs, functools.partial(RobomimicSource, options=RobomimicOptions())),
                            command="bench", args={}, **extra)
     print(json.dumps({"seconds": time.perf_counter() - t, "steps": s.steps_added,
-                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      "worker_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))
 
 
 def child(args: list[str]) -> dict:
@@ -386,6 +387,7 @@ def main() -> None:
     ap.add_argument("--sample-steps", type=int, default=3000, help="frames per camera in the codec table")
     ap.add_argument("--parts", default="codecs,stores,rss", help="comma-separated: codecs, stores, rss")
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2], help="ingest workers to compare (default layout)")
+    ap.add_argument("--only-default", action="store_true", help="stores part: the default layout only (floor and workers)")
     ap.add_argument("--json", action="store_true", help="print every figure as one JSON object on stdout")
     ap.add_argument("--smoke", action="store_true", help="tiny synthetic sizes that finish in seconds, so CI can check the script still runs (the figures mean nothing)")
     args = ap.parse_args()
@@ -437,7 +439,7 @@ def main() -> None:
     if "stores" in parts:
         png_bytes, n_png = png_total(src)
         say(f"\n## stores: PNG of all {n_png} frames {png_bytes / 1e6:.1f} MB (PIL default, one file per frame)")
-        layouts = store_layouts(quick=args.smoke)
+        layouts = store_layouts(quick=args.smoke or args.only_default)
         first = next(iter(layouts))
         jobs = [("floor", None)] + [(f"{name} | workers {w}" if w != 1 else name, {**lay, "workers": w})
                                     for name, lay in layouts.items() for w in (args.workers if name == first else [1])]
@@ -502,10 +504,12 @@ def main() -> None:
                 r = child(["_ingest", json.dumps({"workers": w}), str(store), str(s)])
                 shutil.rmtree(store, ignore_errors=True)
                 rows[f"workers {w}, {s.name}"] = {"steps": r["steps"], "peak_rss_mb": r["peak_rss_mb"],
+                                                  "worker_peak_rss_mb": r["worker_peak_rss_mb"],
                                                   "steps_per_s": r["steps"] / r["seconds"]}
         say("\n## ingest peak RSS at two file sizes (default layout)")
         for k, r in rows.items():
-            say(f"{k:<48} {r['steps']:>7} steps  peak RSS {r['peak_rss_mb']:6.0f} MB  {r['steps_per_s']:7,.0f} steps/s")
+            say(f"{k:<48} {r['steps']:>7} steps  peak RSS {r['peak_rss_mb']:6.0f} MB (largest worker process "
+                f"{r['worker_peak_rss_mb']:4.0f} MB)  {r['steps_per_s']:7,.0f} steps/s")
         result["rss"] = rows
         if args.smoke:
             big.unlink()
