@@ -8,6 +8,7 @@ episode, never by the dataset.
 
 from __future__ import annotations
 
+import contextlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -231,27 +232,28 @@ def ingest_sources(
     with store.operation(command, args) as op:
         try:
             started: set[int] = set()
-            for s, prepared, warnings in prepared_episodes(list(sources), tasks, workers):
-                if s not in started:
-                    started.add(s)
-                    summary.files += 1
-                if prepared is None:
-                    for w in warnings:
-                        summary.warn(w)
-                    continue
-                ep = prepared.episode
-                summary.episodes_seen += 1
-                res = store.append_episode(prepared)
-                if res.duplicate:
-                    summary.duplicates.append(
-                        {"source": f"{ep.source_uri}:{ep.source_key}", "existing_id": res.duplicate_of}
-                    )
-                else:
-                    assert res.id is not None
-                    summary.added.append(res.id)
-                    summary.steps_added += ep.length
-                if on_episode:
-                    on_episode(ep)
+            with contextlib.closing(prepared_episodes(list(sources), tasks, workers)) as feed:  # stops the workers
+                for s, prepared, warnings in feed:
+                    if s not in started:
+                        started.add(s)
+                        summary.files += 1
+                    if prepared is None:
+                        for w in warnings:
+                            summary.warn(w)
+                        continue
+                    ep = prepared.episode
+                    summary.episodes_seen += 1
+                    res = store.append_episode(prepared)
+                    if res.duplicate:
+                        summary.duplicates.append(
+                            {"source": f"{ep.source_uri}:{ep.source_key}", "existing_id": res.duplicate_of}
+                        )
+                    else:
+                        assert res.id is not None
+                        summary.added.append(res.id)
+                        summary.steps_added += ep.length
+                    if on_episode:
+                        on_episode(ep)
         except BaseException:
             store.rollback(before)
             raise
