@@ -195,7 +195,7 @@ def ingest_sources(
     args: dict[str, Any],
     on_episode: Callable[[Episode], None] | None = None,
     on_total: Callable[[int], None] | None = None,
-    workers: int = 1,
+    workers: int = 0,
 ) -> IngestSummary:
     """Validate every source, then append their episodes; on any error undo the whole command.
 
@@ -204,10 +204,11 @@ def ingest_sources(
     as duplicates.
 
     ``workers``: who reads, decodes, checks and hashes episodes while this thread compresses and
-    commits them (``sources/_parallel.py``): 0 inline, 1 one reader thread, N >= 2 N processes
-    (the factories must then pickle: :func:`iter_factories` of a top-level class or
-    ``functools.partial``). Episodes are appended in source order whatever ``workers`` is, so the
-    store is the same.
+    commits them (``sources/_parallel.py``): 0 inline (the default: one episode in memory at a
+    time), 1 one reader thread, N >= 2 N processes (the factories must then pickle:
+    :func:`iter_factories` of a top-level class or ``functools.partial``). Each worker holds up
+    to ``QUEUE_DEPTH`` + 1 episodes, so sources with very long episodes are best left inline.
+    Episodes are appended in source order whatever ``workers`` is, so the store is the same.
     """
     from ldp_data.sources._parallel import plan_tasks, prepared_episodes
 
