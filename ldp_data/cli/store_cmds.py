@@ -76,21 +76,32 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         no_final_obs: Annotated[bool, typer.Option("--no-final-obs", help="Do not append next_obs[-1] as a final row.")] = False,
         task: Annotated[str | None, typer.Option("--task", help="Task name (default: env_args.env_name).")] = None,
         tag: Annotated[list[str] | None, typer.Option("--tag", help="Extra tag for every episode (repeatable).")] = None,
-        image_codec: Annotated[str, typer.Option("--image-codec", help="For a new store: zstd:N (lossless) | none (raw frames).")] = "zstd:3",
-        frames_per_chunk: Annotated[int, typer.Option("--frames-per-chunk", help="For a new store: frames per image chunk.")] = 1,
+        image_codec: Annotated[str, typer.Option(
+            "--image-codec", help="For a new store: zstd:N (lossless) | none (raw frames) | zstd-dict:N (zstd with a "
+            "dictionary per camera, best with --frames-per-chunk 1; zarr-python reads it only with ldp_data's codec: "
+            "docs/store-format.md).")] = "zstd:3",
+        frames_per_chunk: Annotated[int, typer.Option(
+            "--frames-per-chunk", help="For a new store: consecutive frames per compressed image chunk (1: fastest random "
+            "frames, 1.16x PNG size on real renders; 4: 0.74x PNG, faster 9-step windows, random frames 3.5x slower).")] = 1,
         state_only: Annotated[bool, typer.Option(
             "--state-only", help="Accept files without obs/ (states and actions only); default: refuse them.")] = False,
         shard_index: ShardIndexOpt = None,
         num_shards: NumShardsOpt = None,
+        workers: Annotated[int, typer.Option(
+            "--workers", "-j", help="Read, decode, resize and hash episodes on: 0 this thread, 1 one reader thread, "
+            "N>=2 N processes (episodes are still appended in file order: the store is the same).")] = 1,
         json_out: JsonOpt = False,
     ) -> None:
         """Ingest robomimic HDF5 files (demos, or rollouts in robomimic format).
 
         Example: ldp-data ingest robomimic lift_image.hdf5 --store lift.zarr --image-size 64
+        Example: ldp-data ingest robomimic part_*.hdf5 --store lift.zarr --workers 2
 
         Array job (docs/cluster.md): each task ingests its share of the files into its own shard:
           ldp-data ingest robomimic data/*.hdf5 --store shards/part-{index}.zarr --num-shards 8
         """
+        import functools
+
         files, store, shard = pick_shard(files, store, shard_index, num_shards)
         if not files:
             if json_out:
@@ -118,10 +129,10 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             with progress() as bar:
                 task_id = bar.add_task("ingest robomimic", total=None)
                 summary = ingest_sources(
-                    st, iter_factories([str(f) for f in files], lambda p: RobomimicSource(p, opts)),
+                    st, iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=opts)),
                     command="ingest robomimic", args=args,
                     on_total=lambda n: bar.update(task_id, total=n),
-                    on_episode=lambda ep: bar.advance(task_id),
+                    on_episode=lambda ep: bar.advance(task_id), workers=workers,
                 )
         d = summary.as_dict()
         print_warnings(d)

@@ -1,0 +1,145 @@
+"""Image layouts (frames per zstd chunk, the optional dictionary codec): frames read back
+bit-exact through ldp-data, plain zarr-python and tensorstore; a store keeps the layout it records
+whatever the defaults of the code writing to it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ldp_data.episode import Episode
+from ldp_data.errors import StoreError
+from ldp_data.models import DEFAULT_FRAMES_PER_CHUNK, DEFAULT_IMAGE_CODEC
+from ldp_data.store import Store
+from ldp_data.store._direct import supported
+
+from .test_store import make_episode
+
+IMG = "obs/agentview_image"
+
+
+def _frames(eps: list[Episode], name: str = IMG) -> np.ndarray:
+    return np.concatenate([e.streams[name] for e in eps])
+
+
+@pytest.mark.parametrize("fpc", [None, 4])
+def test_layouts_plain_zarr_reads_bit_exact(tmp_path: Path, fpc: int | None) -> None:
+    """The default (one frame per zstd-3 chunk) and multi-frame chunks, whose chunks run across
+    episode boundaries: ldp-data's direct path writes what plain zarr-python reads."""
+    import zarr
+    from zarr.codecs import ShardingCodec, ZstdCodec
+
+    eps = [make_episode(n, seed=i) for i, n in enumerate((5, 1, 13, 7, 4))]  # odd lengths: chunks span episodes
+    kw = {} if fpc is None else {"frames_per_chunk": fpc}
+    with Store.create(tmp_path / "s.zarr", **kw) as st, st.operation("t"):
+        for e in eps:
+            st.append_episode(e)
+    st = Store.open(tmp_path / "s.zarr")
+    spec = st.stream_specs[IMG]
+    want_fpc = DEFAULT_FRAMES_PER_CHUNK if fpc is None else fpc
+    assert (spec.codec, spec.frames_per_chunk) == (DEFAULT_IMAGE_CODEC, want_fpc)
+    assert (DEFAULT_IMAGE_CODEC, DEFAULT_FRAMES_PER_CHUNK) == ("zstd:3", 1)
+    arr = st.array(IMG)
+    (shard,) = arr.metadata.codecs
+    assert isinstance(shard, ShardingCodec) and shard.chunk_shape[0] == want_fpc
+    assert isinstance(list(shard.codecs)[-1], ZstdCodec) and list(shard.codecs)[-1].level == 3
+    assert supported(arr, tmp_path / "s.zarr")  # ldp-data's direct reader and appender take it
+    want = _frames(eps)
+    plain = zarr.open_array(str(tmp_path / "s.zarr" / "data" / "obs" / "agentview_image"), mode="r")
+    np.testing.assert_array_equal(plain[:], want)
+    for i in np.random.default_rng(0).permutation(len(want)):
+        np.testing.assert_array_equal(st.read_frame(IMG, int(i)), want[i])
+    for i, e in enumerate(eps):
+        np.testing.assert_array_equal(st.read_steps(i, 0, e.length, [IMG])[IMG], e.streams[IMG])
+
+
+def test_tensorstore_reads_multi_frame_chunks(tmp_path: Path) -> None:
+    """tests/test_store_format.py reads every array of a default store with tensorstore; this is
+    the 4-frame layout (zarr core codecs too)."""
+    ts = pytest.importorskip("tensorstore")
+    eps = [make_episode(n, seed=i) for i, n in enumerate((6, 3, 9))]
+    with Store.create(tmp_path / "s.zarr", frames_per_chunk=4) as st, st.operation("t"):
+        for e in eps:
+            st.append_episode(e)
+    arr = ts.open({"driver": "zarr3", "kvstore": {"driver": "file", "path": str(tmp_path / "s.zarr" / "data" / "obs" / "agentview_image")}},
+                  open=True).result()
+    np.testing.assert_array_equal(arr.read().result(), _frames(eps))
+
+
+@pytest.mark.parametrize("fpc", [4, 8])
+def test_a_store_keeps_the_layout_it_records(tmp_path: Path, fpc: int) -> None:
+    """A store created with another layout than the default reads and grows with its own, also
+    for an image stream that first appears later."""
+    p = tmp_path / "s.zarr"
+    first = [make_episode(n, seed=i) for i, n in enumerate((5, 3))]
+    with Store.create(p, frames_per_chunk=fpc, steps_per_shard=max(256, fpc)) as st, st.operation("t"):
+        for e in first:
+            st.append_episode(e)
+    later = make_episode(6, seed=7)
+    later.streams["obs/wrist_image"] = np.random.default_rng(1).integers(0, 256, (6, 16, 16, 3), dtype=np.uint8)
+    with Store.open(p, mode="a") as st, st.operation("t"):
+        st.append_episode(later)
+    st = Store.open(p)
+    for name in (IMG, "obs/wrist_image"):
+        assert st.stream_specs[name].frames_per_chunk == fpc
+        assert st.array(name).metadata.codecs[0].chunk_shape[0] == fpc
+    np.testing.assert_array_equal(st.array(IMG)[:], _frames([*first, later]))
+    np.testing.assert_array_equal(st.read_episode(2, ["obs/wrist_image"])["obs/wrist_image"], later.streams["obs/wrist_image"])
+    assert not st.read_steps(0, 0, 5, ["obs/wrist_image"])["obs/wrist_image"].any()  # fill where it lacks the camera
+
+
+def test_bad_layout_options_are_one_line_errors(tmp_path: Path) -> None:
+    with pytest.raises(StoreError, match="at least 1"):
+        Store.create(tmp_path / "a.zarr", frames_per_chunk=0)
+    with pytest.raises(StoreError, match="multiple of frames_per_chunk"):
+        Store.create(tmp_path / "b.zarr", frames_per_chunk=3, steps_per_shard=256)
+    assert not (tmp_path / "a.zarr").exists() and not (tmp_path / "b.zarr").exists()
+
+
+def test_dictionary_layout_is_bit_exact_smaller_and_readable_with_the_codec_registered(tmp_path: Path) -> None:
+    """``--image-codec zstd-dict:3``: one frame per chunk, a dictionary trained on the first
+    episode in the array's metadata; ldp-data's direct path writes the bytes zarr-python's
+    codec pipeline reads (with ``ldp_data.store.zstd_dict`` imported), and it is smaller than
+    plain one-frame zstd on frames that share a scene."""
+    import json
+    import subprocess
+    import sys
+
+    rng = np.random.default_rng(0)
+    scene = rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)  # a fixed scene, a small moving object
+
+    def episode(n: int, seed: int) -> Episode:
+        fr = np.repeat(scene[None], n, axis=0)
+        for t in range(n):
+            y = (seed * 3 + t) % 24
+            fr[t, y : y + 6, 4:10] = 255 - fr[t, y : y + 6, 4:10]
+        return Episode(streams={IMG: fr, "action": rng.uniform(-1, 1, (n, 2)).astype(np.float32)},
+                       source_kind="t", source_uri="m", source_key=f"e{seed}")
+
+    eps = [episode(n, i) for i, n in enumerate((20, 3, 11))]
+    sizes = {}
+    for codec in ("zstd-dict:3", "zstd:3"):
+        p = tmp_path / f"{codec.replace(':', '')}.zarr"
+        with Store.create(p, image_codec=codec, frames_per_chunk=1) as st, st.operation("t"):
+            for e in eps[:2]:
+                st.append_episode(e)
+        with Store.open(p, mode="a") as st, st.operation("t"):  # reopen: the dictionary comes from the metadata
+            st.append_episode(eps[2])
+        st = Store.open(p)
+        assert supported(st.array(IMG), p)
+        want = _frames(eps)
+        for i in range(len(want)):
+            np.testing.assert_array_equal(st.read_frame(IMG, i), want[i])
+        sizes[codec] = sum(f.stat().st_size for f in (p / "data" / "obs" / "agentview_image" / "c").rglob("*") if f.is_file())
+    meta = json.loads((tmp_path / "zstd-dict3.zarr" / "data" / "obs" / "agentview_image" / "zarr.json").read_text())
+    assert meta["codecs"][0]["configuration"]["codecs"][1]["name"] == "ldp_data.zstd_dict"
+    assert sizes["zstd-dict:3"] < 0.5 * sizes["zstd:3"], sizes
+    code = ("import sys, numpy as np, zarr, ldp_data.store.zstd_dict\n"
+            f"a = zarr.open_array({str(tmp_path / 'zstd-dict3.zarr' / 'data' / 'obs' / 'agentview_image')!r}, mode='r')\n"
+            "np.save(sys.stdout.buffer, a[:])\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, check=True)
+    import io
+
+    np.testing.assert_array_equal(np.load(io.BytesIO(proc.stdout)), _frames(eps))
