@@ -6,8 +6,9 @@ its own read-only store handle in the process that iterates it, so DataLoader wo
 safe; under ``torch.distributed`` each rank draws from a disjoint share of the frames and a
 distinct seed.
 
-* :class:`FrameSampler` — images for the VAE, ``(B, 3, H, W)`` float in [-1, 1]; frames are read
-  one at a time from the sharded image stream (never the whole dataset).
+* :class:`FrameSampler` — images for the VAE, ``(B, 3, H, W)`` float in [-1, 1]; a batch's frames
+  are read with :meth:`Store.read_batch` (its chunks decoded on a small thread pool), never the
+  whole dataset.
 * :class:`WindowSampler` — planner windows: the current observation vector and the next
   ``H_p`` ones (end padded by repeating the last frame, with a pad mask).
 * :class:`TransitionSampler` — IDM transitions ``(s_t, s_{t+1}, a_t)`` from action-labelled
@@ -195,7 +196,7 @@ class FrameSampler(_StoreSampler):
     def sample(self, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         steps = _shard(self.steps)
         pick = steps[rng.integers(0, len(steps), size=self.batch_size)]
-        frames = np.stack([self.store.read_frame(self.image_key, int(i)) for i in pick])
+        frames = self.store.read_batch(pick, [self.image_key])[self.image_key]  # chunks decoded on a pool
         x = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0)
         return {"image": x}
 
@@ -369,7 +370,7 @@ class ChunkSampler(_StoreSampler):
             "pad_mask": torch.from_numpy(pad),
         }
         if self.image_key is not None:  # None: a state-space DP (the low-dim vector alone)
-            images = np.stack([self.store.read_frame(self.image_key, int(self.global_start[i])) for i in t])
+            images = self.store.read_batch(self.global_start[t], [self.image_key])[self.image_key]
             out["image"] = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0)
         return out
 

@@ -56,6 +56,7 @@ from ldp_data.models import (
     StoreInfo,
     StreamSpec,
 )
+from ldp_data.store import _read
 from ldp_data.store._direct import DirectAppender, DirectReader, supported
 from ldp_data.store._extra import SCORE_PREFIX, column_attrs, drop_column, is_extra, write_column
 from ldp_data.store._lock import WriterLock
@@ -316,8 +317,24 @@ class Store:
             raise StoreError(f"{self.path}: step {step} outside [0, {self.n_steps})")
         if stream not in self.info.streams:
             self.array(stream)  # raises a clear error naming the streams there are
-        reader = self._reader(stream)
-        return reader.row(step) if reader is not None else self._data_array(stream)[step]
+        return _read.read_frame(self, stream, step)
+
+    def read_batch(
+        self, steps: Sequence[int] | np.ndarray, streams: Sequence[str] | None = None, *,
+        include_stripped: bool = False,
+    ) -> dict[str, np.ndarray]:
+        """Rows of global steps ``steps`` (any order, repeats allowed) of each stream, stacked:
+        ``{stream: (len(steps), *shape)}``. Every stream by default; ``action`` comes with
+        ``action_valid``, masked for stripped episodes as in :meth:`read_steps`. Low-dim rows come
+        from memory, the image chunks of the whole batch are decoded on a small thread pool."""
+        return _read.read_batch(self, steps, streams, include_stripped=include_stripped)
+
+    def _read_cache(self) -> _read.ReadCache:
+        """Low-dim streams and the episode index, valid for the current commit (``_read.py``)."""
+        cache = self.__dict__.get("_rcache")
+        if cache is None:
+            cache = self.__dict__["_rcache"] = _read.ReadCache()
+        return cache.check(self)
 
     def _maybe_dirty(self, name: str, start: int) -> bool:
         """Could rows from ``start`` on hold leftovers (not fill) of an earlier, undone write?"""
@@ -383,8 +400,8 @@ class Store:
 
     @property
     def episode_ends(self) -> np.ndarray:
-        n = self.n_episodes
-        return self._root["meta/episode_ends"][:n] if n else np.zeros((0,), np.int64)
+        """Exclusive end step of each episode (read once per commit; a copy each time)."""
+        return self._read_cache().episode_ends(self)
 
     def array(self, stream: str) -> zarr.Array:
         """The whole concatenated zarr array of ``stream`` (rows past ``n_steps`` are not data)."""
@@ -415,32 +432,10 @@ class Store:
         """Steps ``[start, stop)`` of one episode (episode-relative), for the chosen streams.
 
         ``action`` comes with ``action_valid``; a stripped episode's actions read as NaN with a
-        False mask unless ``include_stripped``.
+        False mask unless ``include_stripped``. Low-dim rows come from memory; the window's image
+        chunks (every image stream together) are decoded on a small thread pool.
         """
-        rec = self.episode(ep_id)
-        stop = rec.length if stop is None else stop
-        if not 0 <= start <= stop <= rec.length:
-            raise StoreError(f"episode {ep_id}: steps [{start}, {stop}) outside [0, {rec.length})")
-        if streams is not None:
-            names = list(streams)
-        else:
-            names = [s for s in rec.streams if s not in MANAGED_STREAMS]
-            if "action" in self.info.streams and "action" not in names:
-                names.append("action")  # action-free episodes read as NaN rows, mask False
-        if "action" in names and "action_valid" not in names:
-            names.append("action_valid")
-        lo, hi = rec.start + start, rec.start + stop
-        out: dict[str, np.ndarray] = {}
-        for name in names:
-            if name not in self.info.streams:
-                raise StoreError(f"{self.path}: episode {ep_id}: no stream '{name}'")
-            reader = self._reader(name)
-            out[name] = reader.rows(lo, hi) if reader is not None else self._data_array(name)[lo:hi]
-        if rec.actions_stripped and not include_stripped:
-            if "action" in out:
-                out["action"] = np.full_like(out["action"], np.nan)
-            out["action_valid"] = np.zeros((hi - lo,), dtype=bool)
-        return out
+        return _read.read_steps(self, ep_id, start, stop, streams, include_stripped)
 
     def read_episode(
         self, ep_id: int, streams: Sequence[str] | None = None, *, include_stripped: bool = False

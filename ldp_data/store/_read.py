@@ -1,0 +1,388 @@
+"""The store's read path: low-dim streams held in memory, the episode index cached, and batches
+and windows whose image chunks are decoded on a small thread pool.
+
+A :class:`ReadCache` belongs to one :class:`~ldp_data.store.Store` object. It holds
+
+* every non-image stream (low-dim observations, actions, masks, latents) whole, loaded on first
+  access — about 40 floats a step, so ~160 B/step; the total is capped by
+  ``LDP_DATA_LOWDIM_CACHE_MB`` (default 512 MiB per reader), past which a stream is read chunk by
+  chunk as before. Images are never held: each read decodes only the chunks it needs.
+* the episode index (each episode's stored extent, trimmed extent and ``actions_stripped``) and
+  ``meta/episode_ends``.
+
+Everything it holds is keyed on the store's committed state: every write to the store goes
+through one commit (``Store._commit`` replaces ``Store.info``; a rollback also replaces
+``Store.table``), so the cache checks that both objects are still the ones it was filled from and
+starts again when either changed. Rows below the committed count never change otherwise.
+
+Decoding: zstd (and ``pread``) release the GIL, so the chunks one batch or window needs are split
+over ``LDP_DATA_READ_THREADS`` threads (default: the CPU count, between 2 and 4); a read of
+fewer than :data:`PARALLEL_MIN` chunks decodes them in the calling thread.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import threading
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import zstandard
+
+from ldp_data.errors import StoreError
+from ldp_data.store._direct import EMPTY, DirectReader
+
+if TYPE_CHECKING:
+    from ldp_data.store.store import Store
+
+PARALLEL_MIN = 4  # chunks: below this a read decodes in the calling thread (pool hand-off costs more)
+_WAVE_FILES = 128  # distinct files of one reader opened per wave (its descriptor LRU holds 256)
+
+
+def lowdim_budget() -> int:
+    """Bytes of non-image streams one reader may hold in memory."""
+    return int(float(os.environ.get("LDP_DATA_LOWDIM_CACHE_MB", "512")) * 2**20)
+
+
+def read_threads() -> int:
+    env = os.environ.get("LDP_DATA_READ_THREADS")
+    if env:
+        return max(1, int(env))
+    return max(2, min(4, os.cpu_count() or 1))
+
+
+_POOL: tuple[int, ThreadPoolExecutor] | None = None
+_LOCAL = threading.local()
+
+
+def _pool() -> ThreadPoolExecutor:
+    """The process's decode pool (a new one after a fork: a parent's threads do not exist there)."""
+    global _POOL
+    if _POOL is None or _POOL[0] != os.getpid():
+        _POOL = (os.getpid(), ThreadPoolExecutor(max_workers=read_threads(), thread_name_prefix="ldp-read"))
+    return _POOL[1]
+
+
+def _layout_for(lay: Any) -> Any:
+    """This thread's copy of a chunk layout: zstd decompressor objects must not be shared
+    between threads, everything else about decoding is the layout's own."""
+    clones = getattr(_LOCAL, "layouts", None)
+    if clones is None:
+        clones = _LOCAL.layouts = {}
+    hit = clones.get(id(lay))
+    if hit is not None and hit[0] is lay:
+        return hit[1]
+    mine = copy.copy(lay)
+    if getattr(lay, "_dctx", None) is not None:
+        mine._dctx = zstandard.ZstdDecompressor()
+    if len(clones) > 256:
+        clones.clear()
+    clones[id(lay)] = (lay, mine)
+    return mine
+
+
+@dataclass
+class EpisodeIndex:
+    """Per committed episode: the stored extent ``[raw_start, raw_stop)``, the extent a reader
+    sees (``start``, ``length``: trims applied) and whether its actions are stripped."""
+
+    raw_start: np.ndarray
+    raw_stop: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    stripped: np.ndarray
+
+    def episode_of(self, steps: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self.raw_stop, steps, side="right")
+
+
+class ReadCache:
+    """What one store object's reads share (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self._info: object = None
+        self._table: object = None
+        self._reset()
+
+    def _reset(self) -> None:
+        self._lowdim: dict[str, np.ndarray | None] = {}
+        self._held = 0
+        self._index: EpisodeIndex | None = None
+        self._ends: np.ndarray | None = None
+
+    def check(self, st: Store) -> ReadCache:
+        if self._info is not st.info or self._table is not st.table:
+            self._reset()
+            self._info, self._table = st.info, st.table
+        return self
+
+    @property
+    def held_bytes(self) -> int:
+        return self._held
+
+    def lowdim(self, st: Store, name: str) -> np.ndarray | None:
+        """Rows ``[0, n_steps)`` of a non-image stream, or None (an image stream, or over budget)."""
+        if name in self._lowdim:
+            return self._lowdim[name]
+        spec = st.info.streams[name]
+        rows: np.ndarray | None = None
+        if spec.kind != "image":
+            n = st.n_steps
+            nbytes = n * np.dtype(spec.dtype).itemsize * int(np.prod(spec.shape or [1]))
+            if self._held + nbytes <= lowdim_budget():
+                reader = st._reader(name)
+                rows = reader.rows(0, n) if reader is not None else np.asarray(st._data_array(name)[:n])
+                rows.flags.writeable = False  # served by copy: a caller's edit cannot reach the cache
+                self._held += nbytes
+        self._lowdim[name] = rows
+        return rows
+
+    def index(self, st: Store) -> EpisodeIndex:
+        if self._index is None:
+            t = st.table
+            n = st.n_episodes
+            raw_start = np.asarray(t.cols["start"][:n], dtype=np.int64)
+            raw_len = np.asarray(t.cols["length"][:n], dtype=np.int64)
+            head = _extra_col(t.extra, "trim.head", n)
+            tail = _extra_col(t.extra, "trim.tail", n)
+            self._index = EpisodeIndex(raw_start, raw_start + raw_len, raw_start + head, raw_len - head - tail,
+                                       np.asarray(t.cols["actions_stripped"][:n], dtype=bool))
+        return self._index
+
+    def episode_ends(self, st: Store) -> np.ndarray:
+        if self._ends is None:
+            n = st.n_episodes
+            self._ends = np.asarray(st._meta_array("episode_ends")[:n]) if n else np.zeros((0,), np.int64)
+        return self._ends.copy()
+
+
+def _extra_col(extra: dict[str, np.ndarray], name: str, n: int) -> np.ndarray:
+    col = extra.get(name)
+    out = np.zeros((n,), dtype=np.int64)
+    if col is not None:
+        m = min(n, col.shape[0])
+        out[:m] = col[:m]
+    return out
+
+
+# -- image chunks ---------------------------------------------------------------------------------
+@dataclass
+class _Task:
+    lay: Any
+    fd: int
+    off: int  # -1: the whole (unsharded) file
+    nbytes: int
+    rows_in_chunk: np.ndarray  # which rows of the decoded chunk ...
+    out_pos: np.ndarray  # ... go to which rows of out
+    out: np.ndarray
+
+
+def _run(task: _Task) -> None:
+    lay = _layout_for(task.lay)
+    if task.off < 0:
+        data = os.pread(task.fd, os.fstat(task.fd).st_size, 0)
+    else:
+        data = os.pread(task.fd, task.nbytes, task.off)
+    rows = lay.decode(data)
+    task.out[task.out_pos] = rows[task.rows_in_chunk]
+
+
+def _run_all(tasks: list[_Task]) -> None:
+    for t in tasks:
+        _run(t)
+
+
+@dataclass
+class _Pending:
+    reader: DirectReader
+    chunk: int
+    out_pos: np.ndarray
+    rows_in_chunk: np.ndarray
+    out: np.ndarray
+
+
+def _plan(reader: DirectReader, rows: np.ndarray, out: np.ndarray) -> list[list[_Pending]]:
+    """The chunks holding ``rows`` of one array (each once), in waves of at most ``_WAVE_FILES``
+    files so that no descriptor a wave uses is closed by the reader's LRU during it."""
+    lay = reader.lay
+    r = lay.rows_per_chunk
+    chunk = rows // r
+    order = np.argsort(chunk, kind="stable")
+    uniq, first = np.unique(chunk[order], return_index=True)
+    bounds = [*first[1:].tolist(), len(order)]
+    waves: list[list[_Pending]] = []
+    wave: list[_Pending] = []
+    files: set[int] = set()
+    lo = 0
+    for c, hi in zip(uniq.tolist(), bounds, strict=True):
+        pos = order[lo:hi]
+        lo = hi
+        k = c // lay.chunks_per_file
+        if k not in files and len(files) >= _WAVE_FILES:
+            waves.append(wave)
+            wave, files = [], set()
+        files.add(k)
+        wave.append(_Pending(reader, c, pos, rows[pos] - c * r, out))
+    if wave:
+        waves.append(wave)
+    return waves
+
+
+def _locate(p: _Pending) -> _Task | None:
+    """Find the chunk's bytes (in the calling thread: the reader's descriptor cache is not
+    shared); a chunk never written reads as the array's fill value."""
+    lay = p.reader.lay
+    entry = p.reader._file(p.chunk // lay.chunks_per_file)
+    off, nbytes = -1, 0
+    if entry is not None and entry[1] is not None:
+        off, nbytes = (int(x) for x in entry[1][p.chunk % lay.chunks_per_file])
+    if entry is None or off == int(EMPTY):
+        p.out[p.out_pos] = lay.fill
+        return None
+    return _Task(lay, entry[0], off, nbytes, p.rows_in_chunk, p.out_pos, p.out)
+
+
+def gather(jobs: Sequence[tuple[DirectReader, np.ndarray]]) -> list[np.ndarray]:
+    """Rows ``idx`` (global, any order, repeats allowed) of each ``(reader, idx)``: every chunk
+    decoded once, the chunks of all jobs together split over the decode pool."""
+    outs: list[np.ndarray] = []
+    plans: list[list[list[_Pending]]] = []
+    for reader, idx in jobs:
+        lay = reader.lay
+        out = np.empty((len(idx), *lay.row_shape), dtype=lay.dtype)
+        outs.append(out)
+        if len(idx):
+            plans.append(_plan(reader, np.asarray(idx, dtype=np.int64), out))
+    for d in range(max((len(p) for p in plans), default=0)):
+        tasks = [t for p in plans if d < len(p) for pend in p[d] if (t := _locate(pend)) is not None]
+        _decode(tasks)
+    return outs
+
+
+def _decode(tasks: list[_Task]) -> None:
+    if len(tasks) < PARALLEL_MIN:
+        _run_all(tasks)
+        return
+    n = min(read_threads(), len(tasks))
+    groups = [tasks[i::n] for i in range(n)]
+    futures = [_pool().submit(_run_all, g) for g in groups[1:]]
+    _run_all(groups[0])  # the calling thread takes a share too
+    for f in futures:
+        f.result()
+
+
+# -- the Store-facing reads -----------------------------------------------------------------------
+def rows_of(st: Store, names: Sequence[str], idx: np.ndarray) -> dict[str, np.ndarray]:
+    """Rows ``idx`` (global steps) of each stream in ``names``: low-dim from memory, image chunks
+    of all streams decoded together on the pool, anything else through zarr."""
+    cache = st._read_cache()
+    out: dict[str, np.ndarray] = {}
+    jobs: list[tuple[str, DirectReader]] = []
+    for name in names:
+        held = cache.lowdim(st, name)
+        if held is not None:
+            out[name] = held[idx]
+            continue
+        reader = st._reader(name)
+        if reader is not None:
+            jobs.append((name, reader))
+            continue
+        arr = st._data_array(name)
+        uniq, inv = np.unique(idx, return_inverse=True)
+        vals = np.asarray(arr.get_orthogonal_selection((uniq,))) if len(uniq) else np.asarray(arr[0:0])
+        out[name] = vals[inv]
+    if jobs:
+        for (name, _), rows in zip(jobs, gather([(r, idx) for _, r in jobs]), strict=True):
+            out[name] = rows
+    return {name: out[name] for name in names}
+
+
+def _names(st: Store, streams: Sequence[str] | None, default: Sequence[str]) -> list[str]:
+    names = list(streams) if streams is not None else list(default)
+    if "action" in names and "action_valid" not in names:
+        names.append("action_valid")
+    return names
+
+
+def read_batch(st: Store, steps: Sequence[int] | np.ndarray, streams: Sequence[str] | None = None, *,
+               include_stripped: bool = False) -> dict[str, np.ndarray]:
+    idx = np.asarray(steps)
+    if idx.ndim != 1 or (idx.size and not np.issubdtype(idx.dtype, np.integer)):
+        raise StoreError(f"{st.path}: read_batch takes a 1-D sequence of integer step indices, got shape "
+                         f"{idx.shape} of {idx.dtype}")
+    idx = idx.astype(np.int64, copy=False)
+    if idx.size and (idx.min() < 0 or idx.max() >= st.n_steps):
+        bad = int(idx[(idx < 0) | (idx >= st.n_steps)][0])
+        raise StoreError(f"{st.path}: step {bad} outside [0, {st.n_steps})")
+    names = _names(st, streams, st.stream_names)
+    for name in names:
+        if name not in st.info.streams:
+            st.array(name)  # raises the one-line error naming the streams there are
+    out = rows_of(st, names, idx)
+    if not include_stripped and "action" in out and idx.size:
+        index = st._read_cache().index(st)
+        stripped = index.stripped[index.episode_of(idx)]
+        if stripped.any():
+            out["action"][stripped] = np.nan
+            out["action_valid"][stripped] = False
+    return out
+
+
+def read_steps(st: Store, ep_id: int, start: int, stop: int | None, streams: Sequence[str] | None,
+               include_stripped: bool) -> dict[str, np.ndarray]:
+    cache = st._read_cache()
+    index = cache.index(st)
+    if streams is None or not 0 <= ep_id < st.n_episodes:
+        rec = st.episode(ep_id)  # the record's stream list; a clear error for a missing episode
+        ep_start, ep_len, stripped = rec.start, rec.length, rec.actions_stripped
+        default = [s for s in rec.streams if s not in ("action_valid",)]
+        if "action" in st.info.streams and "action" not in default:
+            default.append("action")  # action-free episodes read as NaN rows, mask False
+    else:
+        ep_start, ep_len = int(index.start[ep_id]), int(index.length[ep_id])
+        stripped = bool(index.stripped[ep_id])
+        default = []
+    stop = ep_len if stop is None else stop
+    if not 0 <= start <= stop <= ep_len:
+        raise StoreError(f"episode {ep_id}: steps [{start}, {stop}) outside [0, {ep_len})")
+    names = _names(st, streams, default)
+    for name in names:
+        if name not in st.info.streams:
+            raise StoreError(f"{st.path}: episode {ep_id}: no stream '{name}'")
+    lo, hi = ep_start + start, ep_start + stop
+    out: dict[str, np.ndarray] = {}
+    images: list[tuple[str, DirectReader]] = []
+    for name in names:
+        held = cache.lowdim(st, name)
+        if held is not None:
+            out[name] = held[lo:hi].copy()
+            continue
+        reader = st._reader(name)
+        if reader is not None and hi - lo > 1:
+            images.append((name, reader))
+        elif reader is not None:
+            out[name] = reader.rows(lo, hi)
+        else:
+            out[name] = st._data_array(name)[lo:hi]
+    if images:
+        steps = np.arange(lo, hi, dtype=np.int64)
+        for (name, _), rows in zip(images, gather([(r, steps) for _, r in images]), strict=True):
+            out[name] = rows
+    out = {name: out[name] for name in names}  # in the order asked for, as before
+    if stripped and not include_stripped:
+        if "action" in out:
+            out["action"] = np.full_like(out["action"], np.nan)
+        out["action_valid"] = np.zeros((hi - lo,), dtype=bool)
+    return out
+
+
+def read_frame(st: Store, stream: str, step: int) -> np.ndarray:
+    held = st._read_cache().lowdim(st, stream)
+    if held is not None:
+        return held[step].copy()
+    reader = st._reader(stream)
+    return reader.row(step) if reader is not None else st._data_array(stream)[step]
