@@ -39,6 +39,7 @@ from ldp_data.store._direct import EMPTY, DirectReader
 if TYPE_CHECKING:
     from ldp_data.store.store import Store
 
+SMALL_BATCH = 2  # steps: a batch this small reads frame by frame in the calling thread
 PARALLEL_MIN = 4  # chunks: below this a read decodes in the calling thread (pool hand-off costs more)
 _WAVE_FILES = 128  # distinct files of one reader opened per wave (its descriptor LRU holds 256)
 
@@ -95,6 +96,10 @@ class EpisodeIndex:
     start: np.ndarray
     length: np.ndarray
     stripped: np.ndarray
+
+    @property
+    def any_stripped(self) -> bool:
+        return bool(self.stripped.any())
 
     def episode_of(self, steps: np.ndarray) -> np.ndarray:
         return np.searchsorted(self.raw_stop, steps, side="right")
@@ -232,6 +237,16 @@ def _plan(reader: DirectReader, rows: np.ndarray, out: np.ndarray) -> list[list[
     return waves
 
 
+def _plan_range(reader: DirectReader, lo: int, hi: int, out: np.ndarray) -> list[list[_Pending]]:
+    """The chunks holding rows ``[lo, hi)`` (a window: consecutive chunks, sliced, no sorting)."""
+    r = reader.lay.rows_per_chunk
+    pend = []
+    for c in range(lo // r, (hi - 1) // r + 1):
+        a, b = max(lo, c * r), min(hi, (c + 1) * r)
+        pend.append(_Pending(reader, c, slice(a - lo, b - lo), slice(a - c * r, b - c * r), out))  # type: ignore[arg-type]
+    return [pend[i : i + _WAVE_FILES] for i in range(0, len(pend), _WAVE_FILES)]
+
+
 def _locate(p: _Pending) -> _Task | None:
     """Find the chunk's bytes (in the calling thread: the reader's descriptor cache is not
     shared); a chunk never written reads as the array's fill value."""
@@ -246,13 +261,20 @@ def _locate(p: _Pending) -> _Task | None:
     return _Task(lay, entry[0], off, nbytes, p.rows_in_chunk, p.out_pos, p.out)
 
 
-def gather(jobs: Sequence[tuple[DirectReader, np.ndarray]]) -> list[np.ndarray]:
-    """Rows ``idx`` (global, any order, repeats allowed) of each ``(reader, idx)``: every chunk
-    decoded once, the chunks of all jobs together split over the decode pool."""
+def gather(jobs: Sequence[tuple[DirectReader, np.ndarray | slice]]) -> list[np.ndarray]:
+    """Rows ``idx`` (global steps in any order, repeats allowed, or a ``slice(lo, hi)``) of each
+    ``(reader, idx)``: every chunk decoded once, the chunks of all jobs together split over the
+    decode pool."""
     outs: list[np.ndarray] = []
     plans: list[list[list[_Pending]]] = []
     for reader, idx in jobs:
         lay = reader.lay
+        if isinstance(idx, slice):
+            out = np.empty((idx.stop - idx.start, *lay.row_shape), dtype=lay.dtype)
+            if idx.stop > idx.start:
+                plans.append(_plan_range(reader, idx.start, idx.stop, out))
+            outs.append(out)
+            continue
         out = np.empty((len(idx), *lay.row_shape), dtype=lay.dtype)
         outs.append(out)
         if len(idx):
@@ -288,6 +310,9 @@ def rows_of(st: Store, names: Sequence[str], idx: np.ndarray) -> dict[str, np.nd
             out[name] = held[idx]
             continue
         reader = st._reader(name)
+        if reader is not None and len(idx) <= SMALL_BATCH:
+            out[name] = _rows_serial(reader, idx)
+            continue
         if reader is not None:
             jobs.append((name, reader))
             continue
@@ -301,6 +326,17 @@ def rows_of(st: Store, names: Sequence[str], idx: np.ndarray) -> dict[str, np.nd
     return {name: out[name] for name in names}
 
 
+def _rows_serial(reader: DirectReader, idx: np.ndarray) -> np.ndarray:
+    """A few rows one by one through the reader itself (no planning, no hand-off)."""
+    lay = reader.lay
+    out = np.empty((len(idx), *lay.row_shape), dtype=lay.dtype)
+    r = lay.rows_per_chunk
+    for k, i in enumerate(idx.tolist()):
+        rows = reader._chunk(i // r)
+        out[k] = rows[i % r] if rows is not None else lay.fill
+    return out
+
+
 def _names(st: Store, streams: Sequence[str] | None, default: Sequence[str]) -> list[str]:
     names = list(streams) if streams is not None else list(default)
     if "action" in names and "action_valid" not in names:
@@ -311,11 +347,12 @@ def _names(st: Store, streams: Sequence[str] | None, default: Sequence[str]) -> 
 def read_batch(st: Store, steps: Sequence[int] | np.ndarray, streams: Sequence[str] | None = None, *,
                include_stripped: bool = False) -> dict[str, np.ndarray]:
     idx = np.asarray(steps)
-    if idx.ndim != 1 or (idx.size and not np.issubdtype(idx.dtype, np.integer)):
+    if idx.ndim != 1 or (idx.size and idx.dtype.kind not in "iu"):
         raise StoreError(f"{st.path}: read_batch takes a 1-D sequence of integer step indices, got shape "
                          f"{idx.shape} of {idx.dtype}")
     idx = idx.astype(np.int64, copy=False)
-    if idx.size and (idx.min() < 0 or idx.max() >= st.n_steps):
+    lo, hi = (int(idx.min()), int(idx.max())) if idx.size > 1 else (int(idx[0]),) * 2 if idx.size else (0, 0)
+    if idx.size and (lo < 0 or hi >= st.n_steps):
         bad = int(idx[(idx < 0) | (idx >= st.n_steps)][0])
         raise StoreError(f"{st.path}: step {bad} outside [0, {st.n_steps})")
     names = _names(st, streams, st.stream_names)
@@ -325,8 +362,8 @@ def read_batch(st: Store, steps: Sequence[int] | np.ndarray, streams: Sequence[s
     out = rows_of(st, names, idx)
     if not include_stripped and "action" in out and idx.size:
         index = st._read_cache().index(st)
-        stripped = index.stripped[index.episode_of(idx)]
-        if stripped.any():
+        stripped = index.stripped[index.episode_of(idx)] if index.any_stripped else None
+        if stripped is not None and stripped.any():
             out["action"][stripped] = np.nan
             out["action_valid"][stripped] = False
     return out
@@ -369,8 +406,7 @@ def read_steps(st: Store, ep_id: int, start: int, stop: int | None, streams: Seq
         else:
             out[name] = st._data_array(name)[lo:hi]
     if images:
-        steps = np.arange(lo, hi, dtype=np.int64)
-        for (name, _), rows in zip(images, gather([(r, steps) for _, r in images]), strict=True):
+        for (name, _), rows in zip(images, gather([(r, slice(lo, hi)) for _, r in images]), strict=True):
             out[name] = rows
     out = {name: out[name] for name in names}  # in the order asked for, as before
     if stripped and not include_stripped:
