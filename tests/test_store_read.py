@@ -38,6 +38,12 @@ def _build(path: Path, *, fpc: int = 1, shard: int = 4, codec: str = "zstd:3", s
     return path
 
 
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One store at the default layout, shared by the tests that only read it."""
+    return _build(tmp_path_factory.mktemp("read") / "s.zarr")
+
+
 def _plain(path: Path) -> dict[str, np.ndarray]:
     """Every committed row of every stream, read by zarr-python alone."""
     root = zarr.open_group(str(path), mode="r")
@@ -102,11 +108,13 @@ def test_batches_windows_and_frames_equal_plain_zarr(tmp_path: Path, fpc: int, s
             two = st.read_steps(rec.id, lo, hi, ["obs/wrist_image", "obs/agentview_image", "state"])
             for name, rows in two.items():
                 _same(rows, _masked(st, plain, steps, name))
+            one = st.read_steps(rec.id, lo, hi, ["obs/wrist_image"])  # one long read split over threads
+            _same(one["obs/wrist_image"], plain["obs/wrist_image"][steps])
     _same(st.episode_ends, zarr.open_group(str(path), mode="r")["meta/episode_ends"][:])
 
 
-def test_read_errors_are_one_line(tmp_path: Path) -> None:
-    st = Store.open(_build(tmp_path / "s.zarr"))
+def test_read_errors_are_one_line(built: Path) -> None:
+    st = Store.open(built)
     with pytest.raises(StoreError, match=r"step 999 outside \[0, "):
         st.read_batch([0, 999])
     with pytest.raises(StoreError, match=r"step -1 outside"):
@@ -167,8 +175,8 @@ def test_cache_follows_writes_through_the_same_store(tmp_path: Path) -> None:
     assert st.n_episodes == 3 and len(st.episode_ends) == 3
 
 
-def test_lowdim_held_once_and_bounded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    path = _build(tmp_path / "s.zarr")
+def test_lowdim_held_once_and_bounded(built: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = built
     plain = _plain(path)
     st = Store.open(path)
     steps = np.arange(st.n_steps)
@@ -190,9 +198,9 @@ def test_lowdim_held_once_and_bounded(tmp_path: Path, monkeypatch: pytest.Monkey
     assert small._read_cache().held_bytes == 0
 
 
-def test_pool_threads_configurable(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_pool_threads_configurable(built: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """One thread or several: the same frames (the pool is per process, made anew after a fork)."""
-    path = _build(tmp_path / "s.zarr")
+    path = built
     plain = _plain(path)
     steps = np.random.default_rng(3).integers(0, len(plain["done"]), size=40)
     for threads in ("1", "3"):

@@ -41,6 +41,7 @@ if TYPE_CHECKING:
 
 SMALL_BATCH = 2  # steps: a batch this small reads frame by frame in the calling thread
 PARALLEL_MIN = 4  # chunks: below this a read decodes in the calling thread (pool hand-off costs more)
+_MAX_READ = 8 << 20  # bytes: the longest single read of adjacent chunks
 _WAVE_FILES = 128  # distinct files of one reader opened per wave (its descriptor LRU holds 256)
 
 
@@ -186,19 +187,40 @@ class _Task:
     out: np.ndarray
 
 
-def _run(task: _Task) -> None:
-    lay = _layout_for(task.lay)
-    if task.off < 0:
-        data = os.pread(task.fd, os.fstat(task.fd).st_size, 0)
-    else:
-        data = os.pread(task.fd, task.nbytes, task.off)
-    rows = lay.decode(data)
-    task.out[task.out_pos] = rows[task.rows_in_chunk]
+@dataclass
+class _Read:
+    """One ``pread`` covering one or more chunks that lie back to back in one file."""
+
+    fd: int
+    off: int
+    nbytes: int
+    tasks: list[_Task]
 
 
-def _run_all(tasks: list[_Task]) -> None:
-    for t in tasks:
-        _run(t)
+def _coalesce(tasks: list[_Task]) -> list[_Read]:
+    """Chunks adjacent in a file (a window's, mostly) are fetched with one read."""
+    reads: list[_Read] = []
+    for t in sorted(tasks, key=lambda t: (t.fd, t.off)):
+        last = reads[-1] if reads else None
+        if (last is not None and t.off >= 0 and last.fd == t.fd and last.off >= 0
+                and last.off + last.nbytes == t.off and last.nbytes + t.nbytes <= _MAX_READ):
+            last.nbytes += t.nbytes
+            last.tasks.append(t)
+        else:
+            reads.append(_Read(t.fd, t.off, t.nbytes, [t]))
+    return reads
+
+
+def _run_all(reads: list[_Read]) -> None:
+    for rd in reads:
+        if rd.off < 0:  # an unsharded array: the file is the chunk
+            data = memoryview(os.pread(rd.fd, os.fstat(rd.fd).st_size, 0))
+        else:
+            data = memoryview(os.pread(rd.fd, rd.nbytes, rd.off))
+        for t in rd.tasks:
+            piece = data if rd.off < 0 else data[t.off - rd.off : t.off - rd.off + t.nbytes]
+            rows = _layout_for(t.lay).decode(piece)
+            t.out[t.out_pos] = rows[t.rows_in_chunk]
 
 
 @dataclass
@@ -286,11 +308,22 @@ def gather(jobs: Sequence[tuple[DirectReader, np.ndarray | slice]]) -> list[np.n
 
 
 def _decode(tasks: list[_Task]) -> None:
-    if len(tasks) < PARALLEL_MIN:
-        _run_all(tasks)
+    reads = _coalesce(tasks)
+    if len(tasks) < PARALLEL_MIN or len(reads) == 1 and len(tasks) < 2 * PARALLEL_MIN:
+        _run_all(reads)
         return
-    n = min(read_threads(), len(tasks))
-    groups = [tasks[i::n] for i in range(n)]
+    if len(reads) < read_threads():  # few long reads (windows): split them so every thread has work
+        reads = [_Read(r.fd, t.off, t.nbytes, [t]) if r.off >= 0 else _Read(r.fd, -1, 0, [t])
+                 for r in reads for t in r.tasks] if len(reads) == 1 else reads
+    n = min(read_threads(), len(reads))
+    share = sum(len(r.tasks) for r in reads) / n
+    groups: list[list[_Read]] = [[]]
+    count = 0
+    for r in reads:  # consecutive reads, about the same number of chunks per thread
+        if count >= share * len(groups) and len(groups) < n:
+            groups.append([])
+        groups[-1].append(r)
+        count += len(r.tasks)
     futures = [_pool().submit(_run_all, g) for g in groups[1:]]
     _run_all(groups[0])  # the calling thread takes a share too
     for f in futures:
