@@ -19,7 +19,8 @@ repetitions, each of these reads for as long as ``--seconds``:
 * random 9-step window with both cameras (``Store.read_steps``) vs robomimic uncached
   (``seq_length=9``) and vs LeRobot image mode (``LeRobotDataset`` with ``delta_timestamps`` over
   the dataset ``export lerobot`` writes; base size only: its PNG export is slow);
-* ``read_steps(ep, t, t+1)`` vs one ``read_frame`` per stream, inside ldp-data.
+* ``read_steps(ep, t, t+1)`` vs one ``read_frame`` per stream, inside ldp-data (the single-step
+  calls of one process run in alternating blocks over the same steps).
 
 Every figure is printed, then the median over repetitions of the per-repetition ratio.
 robomimic is installed for the benchmark only:
@@ -70,7 +71,9 @@ def render(path: Path, episodes: int, horizon: int, seed: int) -> None:
 
 
 def grow(src: Path, dst: Path, factor: int) -> None:
-    """A robomimic file with the demos of ``src`` repeated ``factor`` times (real frames)."""
+    """A robomimic file with the demos of ``src`` repeated ``factor`` times (real frames). The
+    store skips an episode whose content it already holds, so each copy's simulator ``states``
+    (not read by any row here) has its time (column 0) moved on by 1000 s per copy."""
     import h5py
 
     tmp = dst.with_name(dst.name + ".partial")
@@ -85,6 +88,11 @@ def grow(src: Path, dst: Path, factor: int) -> None:
         for _rep in range(factor):
             for d in demos:
                 f.copy(f["data"][d], data, name=f"demo_{n}")
+                if _rep and "states" in data[f"demo_{n}"]:
+                    states = data[f"demo_{n}"]["states"]
+                    moved = states[...]
+                    moved[:, 0] += 1000.0 * _rep
+                    states[...] = moved
                 n += 1
         if "total" in data.attrs:
             data.attrs["total"] = int(f["data"].attrs["total"]) * factor
@@ -136,6 +144,26 @@ def _timed(fn, n_max: int, seconds: float) -> float:  # noqa: ANN001
     return i / (time.perf_counter() - t0)
 
 
+def _interleaved(fns: dict, n_max: int, seconds: float, block: int = 50) -> dict:  # noqa: ANN001
+    """Calls per second of each ``fn(i)``, run in alternating blocks over the same indices so that
+    a change of load between them cannot favour one (``seconds`` in all)."""
+    for fn in fns.values():
+        fn(0)
+    spent = dict.fromkeys(fns, 0.0)
+    calls = dict.fromkeys(fns, 0)
+    t_end = time.perf_counter() + seconds
+    i = 1
+    while i + block < n_max and (i == 1 or time.perf_counter() < t_end):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            for j in range(i, i + block):
+                fn(j)
+            spent[name] += time.perf_counter() - t0
+            calls[name] += block
+        i += block
+    return {name: calls[name] / spent[name] for name in fns}
+
+
 def measure_ldp(args: dict) -> dict:
     import numpy as np
 
@@ -158,17 +186,20 @@ def measure_ldp(args: dict) -> dict:
         for s in streams:
             st.read_frame(s, int(steps[i]))
 
+    def one_step(i: int) -> None:
+        t = int(steps[i] - starts[ep_of[i]])
+        st.read_steps(int(ep_of[i]), t, t + 1, streams)
+
+    single = {"per_frame": per_frame, "read_steps_1": one_step}
     if has_batch:
-        out["step"] = _timed(lambda i: st.read_batch(steps[i : i + 1], streams), args["n"], sec)
+        single["step"] = lambda i: st.read_batch(steps[i : i + 1], streams)
+    out.update(_interleaved(single, args["n"], 2 * sec))
+    if not has_batch:
+        out["step"] = out["per_frame"]
+    else:
         batches = rng.integers(0, st.n_steps, size=(args["n"] // BATCH + 2, BATCH))
         out["batch64"] = BATCH * _timed(lambda i: st.read_batch(batches[i % len(batches)], streams),
                                         len(batches) - 1, sec)
-    else:
-        out["step"] = _timed(per_frame, args["n"], sec)
-    out["per_frame"] = _timed(per_frame, args["n"], sec)
-    out["read_steps_1"] = _timed(
-        lambda i: st.read_steps(int(ep_of[i]), int(steps[i] - starts[ep_of[i]]),
-                                int(steps[i] - starts[ep_of[i]]) + 1, streams), args["n"], sec)
 
     def window(i: int) -> None:
         e = int(ep_of[i])
@@ -323,6 +354,8 @@ def run(args: argparse.Namespace) -> None:
         steps, lowdim = count_steps(source)
         store = OUT / f"{source.stem}.zarr"
         ing = ingest(source, store)
+        if ing["steps"] < steps:
+            print(f"  note: the store holds {ing['steps']} of the file's {steps} steps (duplicates skipped)", file=log)
         print(f"\n## {source.name}: {steps} steps, {ing['episodes']} episodes; low-dim {', '.join(lowdim)}; "
               f"store {sum(f.stat().st_size for f in store.rglob('*') if f.is_file()) / 1e6:.1f} MB "
               f"(source {source.stat().st_size / 1e6:.1f} MB)", file=log)
