@@ -391,12 +391,12 @@ def summarise(figs: dict[str, list[dict]], ours: list[str], log) -> list[dict]: 
     print("  median over repetitions of (ldp-data / peer), same repetition:", file=log)
     out = []
     for row, mine, peer, pfig in ROWS:
+        if peer == "lerobot" and peer not in figs:
+            print(f"    {row}: vs LeRobot image mode: not measured here (LeRobot not available, or not the "
+                  "base size: its export is measured at the first size only)", file=log)
+            continue
         for me in ours:
             peer_label = me if peer == "self" else peer
-            if peer_label not in figs:
-                if peer == "lerobot":
-                    print(f"    {row}: vs LeRobot image mode: not measured (LeRobot not available)", file=log)
-                continue
             pairs = [(a.get(mine), b.get(pfig)) for a, b in zip(figs[me], figs[peer_label], strict=True)]
             pairs = [(a, b) for a, b in pairs if a and b]
             if not pairs:

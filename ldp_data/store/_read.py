@@ -97,10 +97,7 @@ class EpisodeIndex:
     start: np.ndarray
     length: np.ndarray
     stripped: np.ndarray
-
-    @property
-    def any_stripped(self) -> bool:
-        return bool(self.stripped.any())
+    any_stripped: bool = False
 
     def episode_of(self, steps: np.ndarray) -> np.ndarray:
         return np.searchsorted(self.raw_stop, steps, side="right")
@@ -155,8 +152,9 @@ class ReadCache:
             raw_len = np.asarray(t.cols["length"][:n], dtype=np.int64)
             head = _extra_col(t.extra, "trim.head", n)
             tail = _extra_col(t.extra, "trim.tail", n)
+            stripped = np.asarray(t.cols["actions_stripped"][:n], dtype=bool)
             self._index = EpisodeIndex(raw_start, raw_start + raw_len, raw_start + head, raw_len - head - tail,
-                                       np.asarray(t.cols["actions_stripped"][:n], dtype=bool))
+                                       stripped, bool(stripped.any()))
         return self._index
 
     def episode_ends(self, st: Store) -> np.ndarray:
@@ -337,10 +335,11 @@ def rows_of(st: Store, names: Sequence[str], idx: np.ndarray) -> dict[str, np.nd
     cache = st._read_cache()
     out: dict[str, np.ndarray] = {}
     jobs: list[tuple[str, DirectReader]] = []
+    one = int(idx[0]) if len(idx) == 1 else None
     for name in names:
         held = cache.lowdim(st, name)
         if held is not None:
-            out[name] = held[idx]
+            out[name] = held[one : one + 1].copy() if one is not None else held[idx]
             continue
         reader = st._reader(name)
         if reader is not None and len(idx) <= SMALL_BATCH:
@@ -356,7 +355,8 @@ def rows_of(st: Store, names: Sequence[str], idx: np.ndarray) -> dict[str, np.nd
     if jobs:
         for (name, _), rows in zip(jobs, gather([(r, idx) for _, r in jobs]), strict=True):
             out[name] = rows
-    return {name: out[name] for name in names}
+        return {name: out[name] for name in names}
+    return out
 
 
 def _rows_serial(reader: DirectReader, idx: np.ndarray) -> np.ndarray:
@@ -420,8 +420,9 @@ def read_steps(st: Store, ep_id: int, start: int, stop: int | None, streams: Seq
     if not 0 <= start <= stop <= ep_len:
         raise StoreError(f"episode {ep_id}: steps [{start}, {stop}) outside [0, {ep_len})")
     names = _names(st, streams, default)
+    specs = st.info.streams
     for name in names:
-        if name not in st.info.streams:
+        if name not in specs:
             raise StoreError(f"{st.path}: episode {ep_id}: no stream '{name}'")
     lo, hi = ep_start + start, ep_start + stop
     out: dict[str, np.ndarray] = {}
@@ -441,7 +442,7 @@ def read_steps(st: Store, ep_id: int, start: int, stop: int | None, streams: Seq
     if images:
         for (name, _), rows in zip(images, gather([(r, slice(lo, hi)) for _, r in images]), strict=True):
             out[name] = rows
-    out = {name: out[name] for name in names}  # in the order asked for, as before
+        out = {name: out[name] for name in names}  # in the order asked for, as before
     if stripped and not include_stripped:
         if "action" in out:
             out["action"] = np.full_like(out["action"], np.nan)
