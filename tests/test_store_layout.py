@@ -132,6 +132,10 @@ def test_dictionary_layout_is_bit_exact_smaller_and_readable_with_the_codec_regi
         want = _frames(eps)
         for i in range(len(want)):
             np.testing.assert_array_equal(st.read_frame(IMG, i), want[i])
+        # batches and windows decode on the read pool's threads, each with its own decompressor
+        steps = list(range(len(want)))[::-1]
+        np.testing.assert_array_equal(st.read_batch(steps, [IMG])[IMG], want[steps])
+        np.testing.assert_array_equal(st.read_steps(0, 0, 20, streams=[IMG])[IMG], want[:20])
         sizes[codec] = sum(f.stat().st_size for f in (p / "data" / "obs" / "agentview_image" / "c").rglob("*") if f.is_file())
     meta = json.loads((tmp_path / "zstd-dict3.zarr" / "data" / "obs" / "agentview_image" / "zarr.json").read_text())
     assert meta["codecs"][0]["configuration"]["codecs"][1]["name"] == "ldp_data.zstd_dict"

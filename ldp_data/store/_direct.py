@@ -88,8 +88,15 @@ class _Layout:
         self._ndim = arr.ndim
         self._cctx = zstandard.ZstdCompressor(level=level) if level is not None else None  # standard zstd frames
         self._dctx = zstandard.ZstdDecompressor() if level is not None else None
-        if len(chain) == 2 and hasattr(chain[1], "dictionary"):  # ldp_data.zstd_dict: the same frames, with its dictionary
-            self._cctx, self._dctx = chain[1].compressor(), chain[1].decompressor()  # type: ignore[attr-defined]
+        self._dict_codec = chain[1] if len(chain) == 2 and hasattr(chain[1], "dictionary") else None
+        if self._dict_codec is not None:  # ldp_data.zstd_dict: the same frames, with its dictionary
+            self._cctx, self._dctx = self._dict_codec.compressor(), self._dict_codec.decompressor()
+
+    def new_decompressor(self) -> zstandard.ZstdDecompressor | None:
+        """A fresh decompressor for this layout's chunks (one per thread: they are not thread-safe)."""
+        if self._dict_codec is not None:
+            return self._dict_codec.decompressor()
+        return zstandard.ZstdDecompressor() if self._dctx is not None else None
 
     def file_for(self, k: int) -> Path:
         return self.dir / self._sep.join(["c", str(k)] + ["0"] * (self._ndim - 1))

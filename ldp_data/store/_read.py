@@ -31,7 +31,6 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import zstandard
 
 from ldp_data.errors import StoreError
 from ldp_data.store._direct import EMPTY, DirectReader
@@ -80,7 +79,7 @@ def _layout_for(lay: Any) -> Any:
         return hit[1]
     mine = copy.copy(lay)
     if getattr(lay, "_dctx", None) is not None:
-        mine._dctx = zstandard.ZstdDecompressor()
+        mine._dctx = lay.new_decompressor()
     if len(clones) > 256:
         clones.clear()
     clones[id(lay)] = (lay, mine)
