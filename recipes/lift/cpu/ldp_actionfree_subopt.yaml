@@ -1,9 +1,10 @@
 # LDP + Action-Free + Subopt on 64x64 agentview images, sized to train on a 2-core CPU
-# (docs/training.md, "An image recipe for the CPU"): the tiny VAE of recipes/tiny.yaml trained
+# (docs/training.md, "The CPU image recipe, measured"): the tiny VAE of recipes/tiny.yaml trained
 # 2,500 steps, then the state recipes' planner (U-Net [32, 64, 128] with the full-resolution
 # skip) and IDM (3 x 256) for 4,000 joint steps. Eval: DDIM-10 at eta 1, 150-step episodes.
-# Not yet measured closed loop: its first run was stopped in the VAE stage (1.4 s per VAE step
-# on a shared CPU) to leave the cores to the state study; see NOTES.md.
+# Measured (docs/training.md, "The CPU image recipe, measured"): 66 min of training on the
+# shared 2-core CPU, 0/20 on Lift; the planner does not yet beat the repeat-state baseline
+# (issue 19), while the state-space twin on the same data succeeds 16/20.
 extends: [../ldp_actionfree_subopt.yaml, ../../tiny.yaml]
 name: lift-ldp-actionfree-subopt-cpu
 store: ../../stores/lift_img.zarr
