@@ -137,6 +137,14 @@ def test_collection_reads_like_one_store(built: dict) -> None:
             # global steps: a frame read by the collection's step index is the episode's frame
             np.testing.assert_array_equal(coll.read_frame("obs/agentview_image", r.start + 1), b["obs/agentview_image"][1])
         assert np.array_equal(np.diff(np.r_[0, coll.episode_ends]), [r.length for r in coll.episodes()])
+        # a batch of steps from every shard, in any order, reads as the single store's same steps
+        pairs = [(r.start + t, ref[h].start + t) for h, r in recs.items() for t in (0, r.length - 1)]
+        order = np.random.default_rng(0).permutation(len(pairs))
+        cs, os_ = [pairs[i][0] for i in order], [pairs[i][1] for i in order]
+        a, b = coll.read_batch(cs), one.read_batch(os_)
+        assert a.keys() == b.keys() and "action_valid" in a
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
         # the same query language, collection-wide ids
         for q in ("optimal=true", "optimal=false and has_actions=true", "tag:better", "id in 2..6", "not tag:better"):
             assert len(coll.episodes(q)) == len(one.episodes(q)) or q.startswith("id"), q

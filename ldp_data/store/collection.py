@@ -476,6 +476,42 @@ class Collection:
                      include_stripped: bool = False) -> dict[str, np.ndarray]:
         return self.read_steps(ep_id, 0, None, streams, include_stripped=include_stripped)
 
+    def read_batch(self, steps: Sequence[int] | np.ndarray, streams: Sequence[str] | None = None, *,
+                   include_stripped: bool = False) -> dict[str, np.ndarray]:
+        """Rows of collection-wide ``steps`` (any order, repeats allowed), as :meth:`Store.read_batch`:
+        each shard reads its own steps in one batch; a stream a shard lacks reads as fill."""
+        idx = np.asarray(steps, dtype=np.int64).reshape(-1)
+        if len(idx) and (idx.min() < 0 or idx.max() >= self.n_steps):
+            bad = int(idx[(idx < 0) | (idx >= self.n_steps)][0])
+            raise StoreError(f"{self.path}: step {bad} outside [0, {self.n_steps})")
+        names = list(streams) if streams is not None else [s for s in self._specs if s != "action_valid"]
+        for n in names:
+            if n not in self._specs and n != "action_valid":
+                raise StoreError(f"{self.path}: no stream '{n}' (streams: {', '.join(self._specs)})")
+        if "action" in names and "action_valid" not in names:
+            names.append("action_valid")
+        out: dict[str, np.ndarray] = {}
+        for n in names:
+            spec = self._specs[n] if n in self._specs else None
+            shape = tuple(spec.shape) if spec is not None else ()
+            dtype = spec.dtype if spec is not None else "bool"
+            out[n] = np.full((len(idx), *shape), _fill(dtype) if spec is not None else False, dtype=dtype)
+        shard_of = np.searchsorted(self.step_offsets, idx, side="right") - 1
+        for k in np.unique(shard_of):
+            rows = np.flatnonzero(shard_of == k)
+            st = self.shards[int(k)]
+            mine = [n for n in names if n in st.stream_specs or n == "action_valid"]
+            if "action_valid" in mine and "action" not in st.stream_specs:
+                mine.remove("action_valid")
+            ask = [n for n in mine if n != "action_valid"]
+            if not ask:
+                continue
+            got = st.read_batch(idx[rows] - self.step_offsets[int(k)], ask, include_stripped=include_stripped)
+            for n, v in got.items():
+                if n in out:
+                    out[n][rows] = v
+        return out
+
     def read_frame(self, stream: str, step: int) -> np.ndarray:
         """One step of one stream by collection-wide step index (what the samplers call)."""
         k, local = self.locate_step(step)
