@@ -195,3 +195,14 @@ def test_rerunning_a_split_removes_episodes_it_no_longer_selects(small: Store) -
     n = len(small.provenance())
     split_paper(small, "p", expert=1, suboptimal=1, pick="first")  # same split again: a record, no change
     assert len(small.provenance()) == n + 1 and small.episode(6).splits == {"p": "suboptimal"}
+
+
+def test_split_fractions_default_is_ten_percent_val(small: Store) -> None:
+    """Kills the mutant of ``split_fractions``'s default ``val=0.1`` (e.g. 1.1: every call
+    without --val would fail), stratified by (optimal, has_actions) by default."""
+    res = split_fractions(small, "d", dry_run=True)
+    # strata: (True, True) 6 -> round(0.6) = 1; (False, True) 4 -> 0, raised to 1; (True, False) 2 -> raised
+    # to 1; (None, True) 1 -> 0
+    assert res.counts() == {"train": 10, "val": 3}
+    assert set(res.strata) == {"optimal=True,has_actions=True", "optimal=False,has_actions=True",
+                               "optimal=True,has_actions=False", "optimal=None,has_actions=True"}
