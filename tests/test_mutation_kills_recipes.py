@@ -143,3 +143,22 @@ def test_dp_recipe_accepts_episodes_shorter_than_the_window(store: Store, store_
     """The window check applies to LDP only; kills mutants of its ``method`` condition."""
     r = resolve(recipe(store_path, method="dp", horizons={"window": 25, "action": 4}), store)
     assert len(r.planner) == 8
+
+
+def test_window_may_equal_the_longest_planner_episode(tmp_path: Path) -> None:
+    """An episode exactly one window long is enough (``longest < window`` is the error); kills the
+    ``<=`` mutant of that check. Also pins the suboptimal-IDM message's wording (its case mutants)."""
+    path = tmp_path / "w.zarr"
+    with Store.create(path) as st, st.operation("test"):
+        for i, (n, opt) in enumerate(((9, True), (5, True), (6, False))):
+            st.append_episode(Episode(streams={"obs/pos": np.zeros((n, 2), np.float32),
+                                               "action": np.zeros((n, 2), np.float32)},
+                                      source_kind="test", source_uri="t", source_key=f"e{i}", optimal=opt))
+    base = {"name": "w", "store": str(path), "data": {"image_key": None, "proprio_keys": ["obs/pos"]},
+            "horizons": {"window": 9, "action": 4}}
+    with Store.open(path) as st:
+        assert resolve(Recipe.model_validate(base), st).planner == [0, 1]
+        with pytest.raises(ConfigError, match="window: 13 is longer than every planner episode"):
+            resolve(Recipe.model_validate({**base, "horizons": {"window": 13, "action": 4}}), st)
+        with pytest.raises(ConfigError, match=r"the IDM selection has no suboptimal episodes with actions \(use 1\.0"):
+            resolve(Recipe.model_validate({**base, "idm": {"where": "optimal=true"}}), st)
