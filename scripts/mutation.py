@@ -50,7 +50,23 @@ def _env() -> dict[str, str]:
     return {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
 
 
+# mutmut's run with two changes for a shared, loaded machine at nice 19:
+# * no "clean tests" pass: every run here collects fresh test statistics first, which runs the
+#   same tests unmutated and stops unless they all pass, so a second unmutated pass only doubles
+#   the set-up cost;
+# * its wall-clock limit per mutant ((test seconds + timeout_constant) x timeout_multiplier)
+#   becomes 100 x that + 10 minutes: a starved process is not a hung one (at nice 19 a mutant
+#   got 1-4 % of a core, and every mutant "timed out"). The CPU-time limit (RLIMIT_CPU,
+#   2 x that product) still stops a mutant that loops.
+_RUN = ("import sys; import mutmut.__main__ as m; from mutmut.workers import isolation as iso; "
+        "iso.ForkRunner.run_clean_tests = lambda self, tests: 0; _reg = iso.register_timeout; "
+        "iso.register_timeout = lambda pid, timeout_s: _reg(pid, timeout_s * 100 + 600); "
+        "sys.argv = ['mutmut', *sys.argv[1:]]; m.cli()")
+
+
 def _mutmut(module: str, *args: str) -> int:
+    if args and args[0] == "run":
+        return subprocess.call([sys.executable, "-c", _RUN, *args], cwd=WORK / module, env=_env())
     exe = Path(sys.executable).with_name("mutmut")
     return subprocess.call([str(exe), *args], cwd=WORK / module, env=_env())
 
@@ -146,8 +162,8 @@ def cmd_run(a: argparse.Namespace) -> int:
         else:
             print(f"{a.module}: all {len(names)} mutants")
         (WORK / a.module / "sample.txt").write_text("\n".join(names) + "\n")
-    # fresh test statistics every run: the test selection may have changed since the last one
-    (WORK / a.module / "mutants" / "mutmut-stats.json").unlink(missing_ok=True)
+    if not a.keep_stats:  # fresh test statistics every run: the test selection may have changed
+        (WORK / a.module / "mutants" / "mutmut-stats.json").unlink(missing_ok=True)
     return _mutmut(a.module, "run", "--max-children", "1", *names)
 
 
@@ -205,6 +221,8 @@ def main() -> int:
                    "(e.g. survived), or these comma-separated names")
     r.add_argument("--baseline", action="store_true",
                    help="leave out tests/test_mutation_kills_*.py (the score before them)")
+    r.add_argument("--keep-stats", action="store_true",
+                   help="reuse the last run's test statistics (only when the tests are unchanged since)")
     r.set_defaults(fn=cmd_run)
     p = sub.add_parser("report", help="score per module from the recorded runs")
     p.add_argument("--json", default="")
