@@ -59,7 +59,8 @@ def _env() -> dict[str, str]:
 #   got 1-4 % of a core, and every mutant "timed out"). The CPU-time limit (RLIMIT_CPU,
 #   2 x that product) still stops a mutant that loops.
 _RUN = ("import sys; import mutmut.__main__ as m; from mutmut.workers import isolation as iso; "
-        "iso.ForkRunner.run_clean_tests = lambda self, tests: 0; _reg = iso.register_timeout; "
+        "iso.ForkRunner.run_clean_tests = iso.ForkServerRunner.run_clean_tests = lambda self, tests: 0; "
+        "_reg = iso.register_timeout; "
         "iso.register_timeout = lambda pid, timeout_s: _reg(pid, timeout_s * 100 + 600); "
         "sys.argv = ['mutmut', *sys.argv[1:]]; m.cli()")
 
@@ -94,6 +95,7 @@ def prepare(module: str, baseline: bool = False) -> Path:
              f"pytest_add_cli_args_test_selection = {_toml_list(tests)}",
              f"pytest_add_cli_args = {_toml_list(common['pytest_add_cli_args'])}",
              f"timeout_multiplier = {common['timeout_multiplier']}", f"timeout_constant = {common['timeout_constant']}",
+             f"process_isolation = {json.dumps(common['process_isolation'])}",
              f"use_git_change_detection = {str(common['use_git_change_detection']).lower()}"]
     text = (ROOT / "pyproject.toml").read_text()
     (d / "pyproject.toml").write_text(text + "\n# written by scripts/mutation.py for " + module + "\n"
