@@ -162,3 +162,18 @@ def test_window_may_equal_the_longest_planner_episode(tmp_path: Path) -> None:
             resolve(Recipe.model_validate({**base, "horizons": {"window": 13, "action": 4}}), st)
         with pytest.raises(ConfigError, match=r"the IDM selection has no suboptimal episodes with actions \(use 1\.0"):
             resolve(Recipe.model_validate({**base, "idm": {"where": "optimal=true"}}), st)
+
+
+def test_empty_or_bad_selection_errors_name_their_role(store: Store, store_path: Path) -> None:  # noqa: F811
+    """An empty VAE selection, an empty state-space planner selection, and a bad vae / planner
+    query each fail with a message naming the field (kills ``resolve``'s role-label mutants,
+    which turn these into an AttributeError or a wrong field name)."""
+    with pytest.raises(ConfigError, match=r"recipe t: vae: the selection is empty \(where 'tag:nothing'"):
+        resolve(recipe(store_path, vae={"where": "tag:nothing"}), store)
+    with pytest.raises(ConfigError, match=r"recipe t: planner: the selection is empty"):
+        resolve(recipe(store_path, data={"image_key": None, "proprio_keys": ["obs/pos"]},
+                       planner={"where": "tag:nothing"}), store)
+    with pytest.raises(ConfigError, match=r"recipe t: vae\.where: "):
+        resolve(recipe(store_path, vae={"where": "nosuchfield=1"}), store)
+    with pytest.raises(ConfigError, match=r"recipe t: planner\.where: "):
+        resolve(recipe(store_path, planner={"where": "nosuchfield=1"}), store)
