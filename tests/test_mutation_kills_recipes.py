@@ -177,3 +177,10 @@ def test_empty_or_bad_selection_errors_name_their_role(store: Store, store_path:
         resolve(recipe(store_path, vae={"where": "nosuchfield=1"}), store)
     with pytest.raises(ConfigError, match=r"recipe t: planner\.where: "):
         resolve(recipe(store_path, planner={"where": "nosuchfield=1"}), store)
+
+
+def test_override_creates_a_missing_section(tmp_path: Path) -> None:
+    """``--set model.size=paper`` on a recipe without a ``model`` section creates it (kills
+    ``_set_dotted_10``: ``setdefault(k)`` without the ``{}`` default, which reports 'not a mapping')."""
+    p = _write(tmp_path / "r.yaml", {"name": "r", "store": "s"})
+    assert Recipe.load(p, {"model.size": "paper", "eval.episodes": 7}).model.size == "paper"
