@@ -174,3 +174,28 @@ def test_window_and_chunk_iterators_yield_batches(small: Store, store_path: Path
     assert "image" not in c and c["action"].shape == (4, 3, 2) and c["proprio"].shape == (4, 2)
     tr = next(iter(TransitionSampler(str(store_path), [0, 1], [2], POS, stats, batch_size=4, seed=1)))
     assert int(tr["optimal"].sum()) == 2
+
+
+def test_each_rank_gets_its_own_stride_of_the_items(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Kills ``x__shard__mutmut_4`` (a rank's share replaced): under DDP rank r of w samples only
+    items r, r + w, ...; a rank left without items is a one-line error."""
+    import ldp_data.samplers as S
+
+    items = np.arange(10)
+    monkeypatch.setattr(S, "_rank_world", lambda: (1, 3))
+    np.testing.assert_array_equal(S._shard(items), [1, 4, 7])
+    monkeypatch.setattr(S, "_rank_world", lambda: (0, 1))
+    assert S._shard(items) is items
+    monkeypatch.setattr(S, "_rank_world", lambda: (2, 3))
+    with pytest.raises(ConfigError, match=r"rank 2: no data \(only 2 items for 3 ranks\)"):
+        S._shard(np.arange(2))
+
+
+def test_chunk_sampler_errors_name_the_sampler(small: Store, store_path: Path) -> None:
+    """Kills ``ChunkSampler.__init__`` mutants 11, 75, 76 (the error texts): each says which sampler
+    refused and why, in these words."""
+    stats = compute_stats(small, POS, [0, 1], [0, 1])
+    with pytest.raises(ConfigError, match=r"^ChunkSampler: the proprio layout must not include a latent stream$"):
+        ChunkSampler(str(store_path), [0], None, ObsLayout("obs/pos", []), stats, horizon=2, batch_size=2)
+    with pytest.raises(ConfigError, match=r"^ChunkSampler: the selected episodes have no valid actions$"):
+        ChunkSampler(str(store_path), [3], None, POS, stats, horizon=2, batch_size=2)
