@@ -311,8 +311,10 @@ def ensure_scores(study: Study, log: ProgressFn) -> dict[str, Any]:
                               f"ldp-data score --drop, or use another store)")
         if not have:
             log(f"score: {method} on '{sc.where}'")
-            opts = ScoreOptions(**{**sc.options, **({"state_keys": tuple(sc.options["state_keys"])}
-                                                   if "state_keys" in sc.options else {})})
+            given = dict(sc.options)
+            if "state_keys" in given:  # YAML gives a list; the option is a tuple
+                given["state_keys"] = tuple(given["state_keys"])
+            opts = ScoreOptions(**given)
             with Store.open(study.store, mode="a", command=f"study {study.name}: score") as st:
                 score_store(st, method, sc.where, opts)
                 info = st.column_info(col)

@@ -215,10 +215,8 @@ def test_split_and_recipe_on_a_collection(built: dict, tmp_path: Path) -> None:
     store: is the manifest: the same role counts as on one store."""
     import shutil
 
-    d = tmp_path / "c"
-    shutil.copytree(built["dir"] / "shards", d / "shards")
-    manifest = d / "c.json"
-    write_manifest(manifest, [d / "shards" / f"part-{i}.zarr" for i in range(N_SHARDS)])
+    manifest = _copy_collection(built, tmp_path)
+    d = manifest.parent
     single = tmp_path / "single.zarr"
     shutil.copytree(built["single"], single)
     for path in (manifest, single):
@@ -292,10 +290,7 @@ def test_merge_carries_flags_splits_trims_scores(built: dict, tmp_path: Path) ->
     through merge exactly as the same edits on the single store."""
     import shutil
 
-    d = tmp_path / "c"
-    shutil.copytree(built["dir"] / "shards", d / "shards")
-    manifest = d / "c.json"
-    write_manifest(manifest, [d / "shards" / f"part-{i}.zarr" for i in range(N_SHARDS)])
+    manifest = _copy_collection(built, tmp_path)
     single = tmp_path / "single.zarr"
     shutil.copytree(built["single"], single)
     for path in (manifest, single):

@@ -492,23 +492,17 @@ class Collection:
             names.append("action_valid")
         out: dict[str, np.ndarray] = {}
         for n in names:
-            spec = self._specs[n] if n in self._specs else None
-            shape = tuple(spec.shape) if spec is not None else ()
-            dtype = spec.dtype if spec is not None else "bool"
-            out[n] = np.full((len(idx), *shape), _fill(dtype) if spec is not None else False, dtype=dtype)
+            spec = self._specs.get(n)
+            shape, dtype = (tuple(spec.shape), spec.dtype) if spec is not None else ((), "bool")
+            out[n] = np.full((len(idx), *shape), _fill(dtype), dtype=dtype)
         shard_of = np.searchsorted(self.step_offsets, idx, side="right") - 1
         for k in np.unique(shard_of):
             rows = np.flatnonzero(shard_of == k)
             st = self.shards[int(k)]
-            mine = [n for n in names if n in st.stream_specs or n == "action_valid"]
-            if "action_valid" in mine and "action" not in st.stream_specs:
-                mine.remove("action_valid")
-            ask = [n for n in mine if n != "action_valid"]
-            if not ask:
-                continue
-            got = st.read_batch(idx[rows] - self.step_offsets[int(k)], ask, include_stripped=include_stripped)
-            for n, v in got.items():
-                if n in out:
+            ask = [n for n in names if n != "action_valid" and n in st.stream_specs]
+            if ask:  # the shard's read adds action_valid with action; the rest stays fill
+                got = st.read_batch(idx[rows] - self.step_offsets[int(k)], ask, include_stripped=include_stripped)
+                for n, v in got.items():
                     out[n][rows] = v
         return out
 
