@@ -119,6 +119,9 @@ class ModelSizes(_Strict):
     planner_full_res_skip: bool = Field(
         False, description="feed the planner U-Net's full-resolution skip to its output (DP's drops it; "
                            "narrow planners need it to learn: docs/training.md)")
+    planner_input_skip: bool = Field(
+        False, description="a linear path from the planner U-Net's noisy input to its output (a top level "
+                           "narrower than ~2 channels per observation value cannot copy it: docs/training.md)")
 
 
 class TrainSettings(_Strict):
@@ -139,7 +142,9 @@ class EvalSettings(_Strict):
     env: str | None = None
     episodes: int = Field(50, ge=1)
     horizon: int = Field(400, ge=1)
-    seed: int = 0
+    seed: int = Field(100_000, ge=0, description="first env seed; the default is past the seeds `rollout` and the "
+                                                 "generators record demos from (0, 10000, ...), so a policy is not "
+                                                 "evaluated on its training episodes' initial states")
     sampler: Literal["ddpm", "ddim"] = "ddim"
     ddim_steps: int = Field(10, ge=1)
     ddim_eta: float = Field(0.0, ge=0.0, le=1.0, description="DDIM noise: 0 deterministic, 1 DDPM-like")

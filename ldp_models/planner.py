@@ -41,6 +41,10 @@ class PlannerConfig(BaseModel):
     full_res_skip: bool = False
     """Also feed the full-resolution skip to the output (DP's UNet drops it; narrow planners
     cannot pass every input value through the half-resolution path: docs/training.md)."""
+    input_skip: bool = False
+    """Add a linear (1x1 conv) path from the noisy input to the output. At high noise the
+    epsilon target is nearly the input itself; a U-Net whose top level has fewer than about two
+    channels per observation value cannot copy it through GroupNorm + Mish (docs/training.md)."""
     diffusion: DiffusionConfig = DiffusionConfig()
 
     @model_validator(mode="after")
@@ -110,6 +114,7 @@ class ConditionalUnet1D(nn.Module):
         kernel_size: int = 5,
         n_groups: int = 8,
         full_res_skip: bool = False,
+        input_skip: bool = False,
     ) -> None:
         super().__init__()
         self.step_embed_dim = step_embed_dim
@@ -155,6 +160,12 @@ class ConditionalUnet1D(nn.Module):
             Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
             nn.Conv1d(down_dims[0], input_dim, 1),
         )
+        self.input_skip = None
+        if input_skip:  # starts as the identity: at high noise epsilon is about the input
+            self.input_skip = nn.Conv1d(input_dim, input_dim, 1)
+            with torch.no_grad():
+                self.input_skip.weight.copy_(torch.eye(input_dim).unsqueeze(-1))
+                self.input_skip.bias.zero_()
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
         emb = self.step_mlp(sinusoidal_embedding(t, self.step_embed_dim, "sin_cos"))
@@ -172,7 +183,10 @@ class ConditionalUnet1D(nn.Module):
             h = upsample(res2(res1(h, cond), cond))
         if self.full_res is not None:
             h = self.full_res(torch.cat([h, skips.pop()], dim=1), cond)
-        return self.final(h).transpose(1, 2)  # (B, T, C)
+        out = self.final(h)
+        if self.input_skip is not None:
+            out = out + self.input_skip(x.transpose(1, 2))
+        return out.transpose(1, 2)  # (B, T, C)
 
 
 # --- the planner ----------------------------------------------------------------------------
@@ -193,6 +207,7 @@ class LatentPlanner(nn.Module):
             kernel_size=c.kernel_size,
             n_groups=c.n_groups,
             full_res_skip=c.full_res_skip,
+            input_skip=c.input_skip,
         )
         self.schedule = NoiseSchedule(c.diffusion)
 

@@ -2,6 +2,10 @@
 model:
   size: tiny
   planner_down_dims: null
+  # the tiny U-Net's top level (32 channels) is too narrow to pass 25-30 observation values
+  # through: both skips (docs/training.md, "The CPU image recipe, measured")
+  planner_full_res_skip: true
+  planner_input_skip: true
   vae_channels: [16, 32, 32, 32, 32, 32]
   vae_norm_groups: 8
 train:

@@ -105,10 +105,19 @@ def build_models(recipe: Recipe, obs_dim: int, action_dim: int) -> tuple[LatentP
         p_over["diffusion_step_embed_dim"] = recipe.model.planner_step_embed_dim
     if recipe.model.planner_full_res_skip:
         p_over["full_res_skip"] = True
+    if recipe.model.planner_input_skip:
+        p_over["input_skip"] = True
     if recipe.model.planner_residual:
         p_over["residual"] = True
     preset = recipe.model.size
-    return LatentPlanner(PlannerConfig.preset(preset, **p_over)), InverseDynamics(IDMConfig.preset(preset, **i_over))
+    planner = LatentPlanner(PlannerConfig.preset(preset, **p_over))
+    width = planner.config.down_dims[0]
+    if width < 2 * obs_dim and not planner.config.input_skip:
+        warnings.warn(f"recipe {recipe.name}: the planner U-Net's top level has {width} channels for {obs_dim} "
+                      "observation values (< 2 per value): it copies its noisy input poorly, and epsilon "
+                      "prediction needs that copy at high noise; set model.planner_input_skip: true or widen "
+                      "model.planner_down_dims (docs/training.md)", stacklevel=2)
+    return planner, InverseDynamics(IDMConfig.preset(preset, **i_over))
 
 
 def make_normalizer(stats: Stats) -> Normalizer:

@@ -1,16 +1,18 @@
 # LDP + Action-Free + Subopt on 64x64 agentview images, sized to train on a 2-core CPU
 # (docs/training.md, "The CPU image recipe, measured"): the tiny VAE of recipes/tiny.yaml trained
-# 2,500 steps, then the state recipes' planner (U-Net [32, 64, 128] with the full-resolution
-# skip) and IDM (3 x 256) for 4,000 joint steps. Eval: DDIM-10 at eta 1, 150-step episodes.
-# Measured (docs/training.md, "The CPU image recipe, measured"): 66 min of training on the
-# shared 2-core CPU, 0/20 on Lift; the planner does not yet beat the repeat-state baseline
-# (issue 19), while the state-space twin on the same data succeeds 16/20.
+# 2,500 steps, then a planner U-Net [64, 128, 256] with the full-resolution skip and the linear
+# input skip, and the IDM (3 x 256), for 4,000 joint steps. Eval: DDIM-10 at eta 1, 150-step
+# episodes from env seed 100000 (past every seed the store's rollouts were recorded from).
+# Measured (issue 19): 18/20 on Lift (95 % CI 70-97 %), held-out planner forecast MSE 0.006 vs
+# 0.038 for repeating the current state; the same recipe with the [32, 64, 128] planner and no
+# input skip scored 0/20, its planner unable to copy its 25 noisy input values.
 extends: [../ldp_actionfree_subopt.yaml, ../../tiny.yaml]
 name: lift-ldp-actionfree-subopt-cpu
 store: ../../stores/lift_img.zarr
 model:
-  planner_down_dims: [32, 64, 128]
+  planner_down_dims: [64, 128, 256]
   planner_full_res_skip: true
+  planner_input_skip: true
   idm_blocks: 3
   idm_hidden_dim: 256
 train:
@@ -26,6 +28,7 @@ train:
 eval:
   episodes: 20
   horizon: 150
+  seed: 100000
   sampler: ddim
   ddim_steps: 10
   ddim_eta: 1.0
