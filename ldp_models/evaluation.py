@@ -185,12 +185,36 @@ class EvalResult:
     seconds: float
     written_to_store: int = 0
     per_episode: list[dict[str, Any]] = field(default_factory=list)
+    training_seeds: list[int] = field(default_factory=list)
+    """Eval seeds that a rollout in the run's store was recorded from: not held-out episodes."""
 
     def as_dict(self) -> dict[str, Any]:
         return {"env": self.env, "episodes": self.episodes, "successes": self.successes,
                 "success_rate": round(self.success_rate, 4), "ci95": [round(x, 4) for x in self.ci95],
                 "steps_to_success": self.steps_to_success, "seconds": round(self.seconds, 1),
-                "written_to_store": self.written_to_store, "per_episode": self.per_episode}
+                "written_to_store": self.written_to_store, "per_episode": self.per_episode,
+                "training_seeds": self.training_seeds}
+
+
+def stored_rollout_seeds(store_path: str | Path, env_name: str, seeds: Any) -> list[int]:
+    """Those of ``seeds`` that a rollout episode of ``env_name`` in the store was recorded from
+    (its initial state): evaluating on them is not evaluating on held-out episodes. A store
+    that does not exist holds none."""
+    from ldp_data.store import Store
+
+    wanted = set(seeds)
+    if not Path(store_path).exists():
+        return []
+    clash = []
+    with Store.open(store_path) as st:
+        for r in st.episodes():
+            if r.source_kind != "rollout":
+                continue
+            attrs = st.episode_attrs(r.id)
+            seed = attrs.get("seed")
+            if isinstance(seed, int) and seed in wanted and (attrs.get("env_args") or {}).get("env_name") == env_name:
+                clash.append(seed)
+    return sorted(set(clash))
 
 
 def evaluate(
@@ -251,7 +275,8 @@ def evaluate(
     steps = [p["steps"] for p in per if p["success"]]
     result = EvalResult(env=env_name, episodes=n, successes=succ, success_rate=succ / n if n else 0.0,
                         ci95=wilson(succ, n), steps_to_success=float(np.mean(steps)) if steps else None,
-                        seconds=time.perf_counter() - t0, written_to_store=written, per_episode=per)
+                        seconds=time.perf_counter() - t0, written_to_store=written, per_episode=per,
+                        training_seeds=stored_rollout_seeds(recipe.store, env_name, [p["seed"] for p in per]))
     (run / "eval").mkdir(exist_ok=True)
     (run / "eval" / f"{env_name}_seed{opts.seed}_n{n}.json").write_text(json.dumps(result.as_dict(), indent=1))
     return result
@@ -440,4 +465,5 @@ def evaluate_batched(
     steps = [p["steps"] for p in per if p["success"]]
     return EvalResult(env=spec.env_name, episodes=n, successes=succ, success_rate=succ / n,
                       ci95=wilson(succ, n), steps_to_success=float(np.mean(steps)) if steps else None,
-                      seconds=time.perf_counter() - t0, written_to_store=written, per_episode=per)
+                      seconds=time.perf_counter() - t0, written_to_store=written, per_episode=per,
+                      training_seeds=stored_rollout_seeds(recipe.store, spec.env_name, seeds))

@@ -134,19 +134,9 @@ def ensure_split(study: Study) -> dict[str, int]:
 
 def check_eval_seeds(study: Study, env_name: str) -> None:
     """The eval episodes must be initial states no stored episode of this env was recorded from."""
-    from ldp_data.store import Store
+    from ldp_models.evaluation import stored_rollout_seeds
 
-    seeds = set(range(study.eval.seed, study.eval.seed + study.eval.episodes))
-    clash = []
-    with Store.open(study.store) as st:
-        for r in st.episodes():
-            if r.source_kind != "rollout":
-                continue
-            attrs = st.episode_attrs(r.id)
-            seed = attrs.get("seed")
-            if isinstance(seed, int) and seed in seeds and (attrs.get("env_args") or {}).get("env_name") == env_name:
-                clash.append(seed)
-    clash.sort()
+    clash = stored_rollout_seeds(study.store, env_name, range(study.eval.seed, study.eval.seed + study.eval.episodes))
     if clash:
         raise ConfigError(f"eval.seed: episodes {clash[0]}..{clash[-1]} of the store were recorded from eval "
                           f"seeds ({len(clash)} clash); move eval.seed past every training seed")

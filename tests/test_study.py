@@ -87,11 +87,20 @@ def test_state_recipe_trains_and_evaluates(lift_store: Path, tmp_path: Path) -> 
     er = evaluate_batched(tmp_path / "run", seeds=[100000, 100001], horizon=12, sampler=SamplerChoice("ddim", 2, 1.0))
     assert er.episodes == 2 and [p["seed"] for p in er.per_episode] == [100000, 100001]
     assert all(1 <= p["steps"] <= 12 for p in er.per_episode)
-    # the CLI eval runs it too (unbatched path, no cameras)
-    cli = subprocess.run([sys.executable, "-m", "ldp_data.cli", "eval", str(tmp_path / "run"), "--episodes", "1",
-                          "--horizon", "8", "--seed", "100000", "--json"], capture_output=True, text=True)
+    assert er.training_seeds == [] and r.eval.seed == 100000  # the default eval seeds are past the demos'
+    with Store.open(lift_store) as st:
+        stored = {st.episode_attrs(e.id)["seed"] for e in st.episodes("source=rollout")}
+    demo_seed = min(stored)
+    seen = sorted(stored & {demo_seed, demo_seed + 1})
+    # the CLI eval runs it too (unbatched path, no cameras), and names eval seeds a stored rollout began from
+    cli = subprocess.run([sys.executable, "-m", "ldp_data.cli", "eval", str(tmp_path / "run"), "--episodes", "2",
+                          "--horizon", "8", "--seed", str(demo_seed)], capture_output=True, text=True)
     assert cli.returncode == 0, cli.stderr
-    assert json.loads(cli.stdout)["episodes"] == 1
+    out = " ".join((cli.stdout + cli.stderr).split())
+    assert (f"{len(seen)} of the 2 eval seeds ({seen[0]}..{seen[-1]}) are initial states of rollouts in the run's "
+            "store" in out), out
+    saved = json.loads((tmp_path / "run" / "eval" / f"Lift_seed{demo_seed}_n2.json").read_text())
+    assert saved["episodes"] == 2 and saved["training_seeds"] == seen
 
 
 def test_quick_study_writes_outputs_and_repeats_exactly(lift_store: Path, tmp_path: Path) -> None:

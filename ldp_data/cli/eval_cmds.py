@@ -99,6 +99,11 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             console.print(f"{d['env']}: {d['successes']}/{d['episodes']} successes "
                           f"({100 * d['success_rate']:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%), "
                           f"steps to success {d['steps_to_success']}, {d['written_to_store']} episodes written")
+            if d["training_seeds"]:  # (--json carries them as training_seeds)
+                seen = d["training_seeds"]
+                console.print(f"[yellow]warning: {len(seen)} of the {d['episodes']} eval seeds ({seen[0]}..{seen[-1]}) are "
+                              "initial states of rollouts in the run's store: not held-out episodes; evaluate "
+                              "past them with --seed (the recipes' default eval.seed is 100000)[/yellow]")
 
     @app.command("diagnose")
     def diagnose_cmd(
