@@ -156,6 +156,16 @@ def cmd_run(a: argparse.Namespace) -> int:
         print(f"{a.module}: rerunning {len(names)} recorded mutants ({a.only})")
         if not names:
             return 0
+    elif a.names:  # exactly a recorded set (e.g. an earlier run's sample.txt, after the code moved on)
+        listed = Path(a.names).read_text().split()
+        unknown = [n for n in listed if n not in results]
+        if unknown:
+            print(f"{a.names}: {len(unknown)} of its mutants are not in {a.module} now, e.g. {unknown[0]}",
+                  file=sys.stderr)
+            return 1
+        names = sorted(set(listed))
+        print(f"{a.module}: the {len(names)} mutants listed in {a.names}")
+        (WORK / a.module / "sample.txt").write_text("\n".join(names) + "\n")
     else:
         names = sorted(results)
         if a.sample and a.sample < len(names):
@@ -219,6 +229,9 @@ def main() -> int:
     r.add_argument("module", choices=sorted(MODULES))
     r.add_argument("--sample", type=int, default=0, help="test a seeded uniform sample of N mutants (0: all)")
     r.add_argument("--seed", type=int, default=18)
+    r.add_argument("--names", default="", metavar="FILE",
+                   help="test exactly the mutants named in FILE, one a line (e.g. a sample recorded "
+                   "before the module changed, whose seed now draws other mutants)")
     r.add_argument("--only", default="", help="rerun only the recorded mutants with this status "
                    "(e.g. survived), or these comma-separated names")
     r.add_argument("--baseline", action="store_true",

@@ -158,12 +158,21 @@ def test_collection_reads_like_one_store(built: dict) -> None:
         assert sorted({r.ingest for r in coll.episodes()}) == [0, 1, 2]
 
 
+def _public(cls: type) -> set[str]:
+    """The public attribute names of ``cls``. Under mutation testing (scripts/mutation) mutmut
+    adds a copy of every method to its class for each of its mutants, named
+    ``x\u01c1Class\u01c1method__mutmut_N`` (U+01C1, a character no name of ours has): those
+    are mutmut's, not the API, and would make Store look like it has hundreds of methods
+    Collection lacks."""
+    return {n for n in dir(cls) if not n.startswith("_") and "\u01c1" not in n}
+
+
 def test_collection_has_the_store_read_api() -> None:
     """Everything a reader may call on a Store exists on a Collection (a new Store read API
     needs its collection counterpart): the guard for the samplers' interface."""
     creation = {"create", "open_or_create"}
-    mine = {n for n in dir(Collection) if not n.startswith("_")}
-    missing = {n for n in dir(Store) if not n.startswith("_") and n not in creation} - mine
+    mine = _public(Collection)
+    missing = {n for n in _public(Store) if n not in creation} - mine
     assert not missing, f"Collection lacks {sorted(missing)}"
 
 
