@@ -22,6 +22,7 @@ seed on the same code draws the same mutants; the drawn names are written to
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import random
@@ -144,8 +145,43 @@ def cmd_list(a: argparse.Namespace) -> int:
     return 0
 
 
+def _selection(module: str) -> list[str] | None:
+    """The test files the module's scratch pyproject.toml selects (those of its last run)."""
+    f = WORK / module / "pyproject.toml"
+    if not f.exists():
+        return None
+    return tomllib.loads(f.read_text()).get("tool", {}).get("mutmut", {}).get("pytest_add_cli_args_test_selection")
+
+
+def _carry_stats(module: str, before: list[str] | None, now: list[str] | None) -> bool:
+    """``--keep-stats`` after test files were added to the selection (e.g. the kill tests, after
+    a ``--baseline`` run): mutmut throws its statistics away whenever the selection changes, and
+    collecting them again costs a pass over every selected test. The statistics of the files
+    kept are still right (the code and those files unchanged: the caller's promise), so the
+    recorded selection is moved to the new one; mutmut then finds the added files' tests new and
+    collects statistics for those only (its incremental mode). False: the selection lost a file."""
+    stats = WORK / module / "mutants" / "mutmut-stats.json"
+    if before == now or before is None or now is None or not stats.exists():
+        return True
+    if not set(before) <= set(now):
+        return False
+    data = json.loads(stats.read_text())
+    fingerprint = data.get("config_fingerprint") or {}
+    fingerprint["test_selection"] = hashlib.sha256(repr(tuple(now)).encode()).hexdigest()[:12]  # mutmut's hash
+    data["config_fingerprint"] = fingerprint
+    stats.write_text(json.dumps(data))
+    print(f"{module}: kept the test statistics; mutmut collects them for the added "
+          f"{', '.join(sorted(set(now) - set(before)))} only")
+    return True
+
+
 def cmd_run(a: argparse.Namespace) -> int:
+    before = _selection(a.module)
     generate(a.module, a.baseline)
+    if a.keep_stats and not _carry_stats(a.module, before, _selection(a.module)):
+        print(f"{a.module}: --keep-stats: the test selection lost files since the last run; run without it",
+              file=sys.stderr)
+        return 1
     results = mutant_results(a.module)
     if not results:
         print(f"no mutants for {a.module}", file=sys.stderr)
@@ -237,7 +273,8 @@ def main() -> int:
     r.add_argument("--baseline", action="store_true",
                    help="leave out tests/test_mutation_kills_*.py (the score before them)")
     r.add_argument("--keep-stats", action="store_true",
-                   help="reuse the last run's test statistics (only when the tests are unchanged since)")
+                   help="reuse the last run's test statistics (only when the code and the tests then selected are "
+                   "unchanged since; test files added to the selection get theirs collected alone)")
     r.set_defaults(fn=cmd_run)
     p = sub.add_parser("report", help="score per module from the recorded runs")
     p.add_argument("--json", default="")
