@@ -13,10 +13,11 @@ import pytest
 import zarr
 from zarr.codecs import BytesCodec, GzipCodec
 
-from ldp_data.episode import Episode
+from ldp_data.episode import Episode, StreamInfo
 from ldp_data.errors import QueryError
 from ldp_data.store import Store
 from ldp_data.store.collection import COLLECTION_FORMAT, is_manifest
+from ldp_data.store.merge import merge
 from ldp_data.store.migrate import TEXT_NODES, migrate
 
 from .helpers import ROOT
@@ -161,3 +162,66 @@ def test_is_manifest_reads_only_the_head_of_a_file(tmp_path: Path) -> None:
     assert not is_manifest(data)
     assert not is_manifest(tmp_path)  # a directory
     assert not is_manifest(tmp_path / "missing.json")
+
+
+def _shard(path: Path, first: int, n: int) -> list[Episode]:
+    eps = [Episode(streams=_ep(i).streams, source_kind="test", source_uri="mem", source_key=f"e{i}",
+                   stream_info={"obs/pos": StreamInfo(names=["x", "y", "z"], units="m", rate_hz=20.0)})
+           for i in range(first, first + n)]
+    with Store.create(path) as st, st.operation("test"):
+        for e in eps:
+            st.append_episode(e)
+    return eps
+
+
+def test_batches_from_a_store_opened_by_url_go_through_zarr(store_path: Path) -> None:
+    """A store opened by URL (fsspec: no direct chunk readers) reads the same batches of image
+    and low-dim rows as the local path does. Kills ``_read.x_rows_of__mutmut_43`` (the zarr
+    path's ``np.unique`` without the steps)."""
+    _shard(store_path, 0, 3)
+    local, remote = Store.open(store_path), Store.open(f"file://{store_path}")
+    steps = np.array([7, 0, 3, 3, 11, 1])
+    a, b = local.read_batch(steps), remote.read_batch(steps)
+    assert a.keys() == b.keys() and {"obs/agentview_image", "obs/pos", "action", "action_valid"} <= set(a)
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_merge_keeps_stream_info_and_records_its_sources(tmp_path: Path) -> None:
+    """``merge`` of two shards, one named by URL (read through zarr, not the direct readers):
+    every episode and step arrives, the streams keep their names / units / rate, the merge's
+    provenance record lists its sources, and its result reports the time it took. Kills
+    ``merge.x__stream_info__mutmut_1`` (names dropped), ``merge.x_merge__mutmut_57`` (the
+    record's ``sources`` key renamed), ``merge.xǁMergeResultǁas_dict__mutmut_26`` (``seconds``
+    always 2) and ``collection.x_raw_rows__mutmut_5`` (the direct reader used where there is none)."""
+    a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
+    eps = _shard(a, 0, 2) + _shard(b, 2, 2)
+    sources = [str(a), f"file://{b}"]
+    res = merge(sources, tmp_path / "m.zarr")
+    d = res.as_dict()
+    assert (d["added"], d["steps_added"], d["duplicates"]) == (4, 16, 0)
+    assert d["seconds"] == round(res.seconds, 2) and json.loads(json.dumps(d)) == d
+    st = Store.open(tmp_path / "m.zarr")
+    spec = st.stream_specs["obs/pos"]
+    assert (spec.names, spec.units, spec.rate_hz) == (["x", "y", "z"], "m", 20.0)
+    for i, e in enumerate(eps):
+        got = st.read_episode(i)
+        for name, arr in e.streams.items():
+            np.testing.assert_array_equal(got[name], arr, err_msg=f"{i} {name}")
+    rec = st.provenance()[-1]
+    assert "merge" in rec.command and rec.args["sources"] == sources
+
+
+def test_a_batch_over_more_shard_files_than_the_reader_keeps_open(store_path: Path) -> None:
+    """A batch of steps spread over more shard files (one step each here) than a reader keeps
+    descriptors open for (256) reads right: the chunks are read in waves of at most 128 files.
+    Kills ``_read.x__plan__mutmut_37`` (a wave that grows past that many files: the reader's LRU
+    closes descriptors the wave still reads, "Bad file descriptor")."""
+    rng = np.random.default_rng(1)
+    video = rng.integers(0, 256, (300, 4, 4, 3), dtype=np.uint8)
+    with Store.create(store_path, frames_per_chunk=1, steps_per_shard=1) as st, st.operation("test"):
+        st.append_episode(Episode(streams={"obs/agentview_image": video}, source_kind="test", source_uri="mem",
+                                  source_key="long"))
+    st = Store.open(store_path)
+    steps = rng.permutation(300)
+    np.testing.assert_array_equal(st.read_batch(steps, ["obs/agentview_image"])["obs/agentview_image"], video[steps])
