@@ -16,7 +16,7 @@ from zarr.codecs import BytesCodec, GzipCodec
 from ldp_data.episode import Episode, StreamInfo
 from ldp_data.errors import QueryError
 from ldp_data.store import Store
-from ldp_data.store.collection import COLLECTION_FORMAT, is_manifest
+from ldp_data.store.collection import COLLECTION_FORMAT, is_manifest, write_manifest
 from ldp_data.store.merge import merge
 from ldp_data.store.migrate import TEXT_NODES, migrate
 
@@ -225,3 +225,27 @@ def test_a_batch_over_more_shard_files_than_the_reader_keeps_open(store_path: Pa
     st = Store.open(store_path)
     steps = rng.permutation(300)
     np.testing.assert_array_equal(st.read_batch(steps, ["obs/agentview_image"])["obs/agentview_image"], video[steps])
+
+
+def test_derived_stream_with_blocks_in_the_last_shard_only(tmp_path: Path) -> None:
+    """A derived stream whose blocks all fall in a collection's last shard: the shards before it
+    get the stream too, all fill (NaN), so the collection holds it whole. Kills
+    ``collection.xǁCollectionǁwrite_derived_stream__mutmut_38`` (those shards given ``None``
+    for their blocks)."""
+    shards = [tmp_path / f"s{k}.zarr" for k in range(3)]
+    for k, p in enumerate(shards):
+        _shard(p, 2 * k, 2)
+    manifest = tmp_path / "c.json"
+    write_manifest(manifest, shards)
+    with Store.open(manifest, mode="a", command="encode") as coll, coll.operation("encode", {}):
+        last = [r for r in coll.episodes() if r.id >= 4]
+        coll.write_derived_stream("latent/test", [2], "float32", {"vae_checkpoint": "abc"},
+                                  iter([(r.start, np.full((r.length, 2), r.id, np.float32)) for r in last]))
+    coll = Store.open(manifest)
+    assert coll.stream_specs["latent/test"].derived_from == {"vae_checkpoint": "abc"}
+    for r in coll.episodes():
+        got = coll.read_episode(r.id, ["latent/test"])["latent/test"]
+        assert got.shape == (r.length, 2)
+        assert (got == r.id).all() if r.id >= 4 else np.isnan(got).all(), r.id
+    for p in shards[:2]:
+        assert "latent/test" in Store.open(p).stream_specs
