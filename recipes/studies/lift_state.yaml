@@ -5,6 +5,8 @@
 # from) with DDPM-100 and two DDIM-10 samplers.
 #   ldp-data study recipes/studies/lift_state.yaml            # builds the store if it is missing
 #   ldp-data study recipes/studies/lift_state.yaml --quick    # smoke test
+# Results: docs/results/lift-state-study-skip.md (with the planner input skip the state recipes
+# now have: LDP + Action-Free + Subopt 89/100 vs DP 59/100 with DDPM-100).
 name: lift-state
 store: ../stores/lift_state.zarr
 build:
