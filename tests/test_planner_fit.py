@@ -11,6 +11,7 @@ still); with ``full_res_skip`` (what the CPU recipes use) the same budget learns
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -29,18 +30,19 @@ def _batch(rng: np.random.Generator, b: int, n: int = 6, h: int = 8) -> dict[str
             "future": torch.tensor(future, dtype=torch.float32)}
 
 
-def _fit(full_res_skip: bool, steps: int = 400) -> dict[str, float]:
-    torch.manual_seed(0)
+def _train(planner: LatentPlanner, batch: Callable[[np.random.Generator, int], dict[str, torch.Tensor]],
+           steps: int) -> dict[str, float]:
+    """Train ``steps`` Adam steps on ``batch`` windows, then measure on 256 held-out ones: the
+    epsilon error at t = 90 (where eps is about the input), the DDIM-10 forecast, and the
+    repeat-the-current-state baseline."""
     rng = np.random.default_rng(0)
-    planner = LatentPlanner(PlannerConfig.preset("tiny", obs_dim=12, horizon=8, down_dims=[32, 64, 128],
-                                                 full_res_skip=full_res_skip))
     opt = torch.optim.Adam(planner.parameters(), 1e-3)
     for _ in range(steps):
-        loss, _ = planner.compute_loss(_batch(rng, 64))
+        loss, _ = planner.compute_loss(batch(rng, 64))
         opt.zero_grad()
         loss.backward()
         opt.step()
-    held = _batch(np.random.default_rng(1), 256)
+    held = batch(np.random.default_rng(1), 256)
     with torch.no_grad():
         t = torch.full((256,), 90)
         noise = torch.randn(held["future"].shape, generator=torch.Generator().manual_seed(2))
@@ -50,6 +52,13 @@ def _fit(full_res_skip: bool, steps: int = 400) -> dict[str, float]:
     return {"eps_t90": float(((eps - noise) ** 2).mean()),
             "forecast": float(((plan - held["future"]) ** 2).mean()),
             "repeat": float(((held["obs"][:, None] - held["future"]) ** 2).mean())}
+
+
+def _fit(full_res_skip: bool, steps: int = 400) -> dict[str, float]:
+    torch.manual_seed(0)
+    planner = LatentPlanner(PlannerConfig.preset("tiny", obs_dim=12, horizon=8, down_dims=[32, 64, 128],
+                                                 full_res_skip=full_res_skip))
+    return _train(planner, _batch, steps)
 
 
 @pytest.mark.slow
@@ -99,23 +108,7 @@ def _batch25(rng: np.random.Generator, b: int, h: int = 8) -> dict[str, torch.Te
 
 def _fit25(planner: LatentPlanner, steps: int = 400) -> dict[str, float]:
     torch.manual_seed(0)
-    rng = np.random.default_rng(0)
-    opt = torch.optim.Adam(planner.parameters(), 1e-3)
-    for _ in range(steps):
-        loss, _ = planner.compute_loss(_batch25(rng, 64))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    held = _batch25(np.random.default_rng(1), 256)
-    with torch.no_grad():
-        t = torch.full((256,), 90)
-        noise = torch.randn(held["future"].shape, generator=torch.Generator().manual_seed(2))
-        eps = planner.net(planner.schedule.add_noise(held["future"], noise, t), t, held["obs"])
-        plan = planner.sample(held["obs"], sampler="ddim", num_inference_steps=10, eta=1.0,
-                              generator=torch.Generator().manual_seed(0))
-    return {"eps_t90": float(((eps - noise) ** 2).mean()),
-            "forecast": float(((plan - held["future"]) ** 2).mean()),
-            "repeat": float(((held["obs"][:, None] - held["future"]) ** 2).mean())}
+    return _train(planner, _batch25, steps)
 
 
 @pytest.mark.slow
