@@ -205,16 +205,14 @@ def stored_rollout_seeds(store_path: str | Path, env_name: str, seeds: Any) -> l
     wanted = set(seeds)
     if not Path(store_path).exists():
         return []
-    clash = []
+    clash = set()
     with Store.open(store_path) as st:
-        for r in st.episodes():
-            if r.source_kind != "rollout":
-                continue
+        for r in st.episodes("source=rollout"):
             attrs = st.episode_attrs(r.id)
             seed = attrs.get("seed")
             if isinstance(seed, int) and seed in wanted and (attrs.get("env_args") or {}).get("env_name") == env_name:
-                clash.append(seed)
-    return sorted(set(clash))
+                clash.add(seed)
+    return sorted(clash)
 
 
 def evaluate(
