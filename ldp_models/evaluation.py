@@ -240,6 +240,8 @@ def evaluate(
                           keep="all" if video_dir else keep,  # type: ignore[arg-type]
                           cameras=[camera] if camera else [], image_size=recipe.data.image_size, success_optimal=False,
                           tags=("eval", f"run:{run.name}"))
+    # before any rollout: the failures this eval may write back into that store are not training seeds
+    seen = stored_rollout_seeds(recipe.store, env_name, range(opts.seed, opts.seed + opts.episodes))
     t0 = time.perf_counter()
     per: list[dict[str, Any]] = []
     written = 0
@@ -274,7 +276,7 @@ def evaluate(
     result = EvalResult(env=env_name, episodes=n, successes=succ, success_rate=succ / n if n else 0.0,
                         ci95=wilson(succ, n), steps_to_success=float(np.mean(steps)) if steps else None,
                         seconds=time.perf_counter() - t0, written_to_store=written, per_episode=per,
-                        training_seeds=stored_rollout_seeds(recipe.store, env_name, [p["seed"] for p in per]))
+                        training_seeds=seen)
     (run / "eval").mkdir(exist_ok=True)
     (run / "eval" / f"{env_name}_seed{opts.seed}_n{n}.json").write_text(json.dumps(result.as_dict(), indent=1))
     return result
@@ -392,6 +394,7 @@ def evaluate_batched(
                           keep=keep, cameras=cameras, image_size=recipe.data.image_size,  # type: ignore[arg-type]
                           success_optimal=False, tags=("eval", f"run:{run.name}", f"sampler:{choice.label}"))
     record = store is not None
+    seen = stored_rollout_seeds(recipe.store, spec.env_name, seeds)  # before any rollout (see evaluate)
     t0 = time.perf_counter()
     todo = list(enumerate(seeds))[::-1]
     slots: list[dict[str, Any] | None] = [None] * len(envs)
@@ -464,4 +467,4 @@ def evaluate_batched(
     return EvalResult(env=spec.env_name, episodes=n, successes=succ, success_rate=succ / n,
                       ci95=wilson(succ, n), steps_to_success=float(np.mean(steps)) if steps else None,
                       seconds=time.perf_counter() - t0, written_to_store=written, per_episode=per,
-                      training_seeds=stored_rollout_seeds(recipe.store, spec.env_name, seeds))
+                      training_seeds=seen)
