@@ -147,3 +147,24 @@ def test_dictionary_layout_is_bit_exact_smaller_and_readable_with_the_codec_regi
     import io
 
     np.testing.assert_array_equal(np.load(io.BytesIO(proc.stdout)), _frames(eps))
+
+
+def test_parallel_chunk_encoding_writes_the_same_bytes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An append compresses its chunks together on several zstd threads, in batches that cross
+    shard files: every chunk file is byte-for-byte what one-by-one encoding writes, also for the
+    dictionary codec and a multi-frame layout whose first chunk completes a partly filled one."""
+    from ldp_data.store import _direct
+
+    eps = [make_episode(n, seed=i) for i, n in enumerate((3, 300, 70))]  # 300 > one batch and one shard
+    for kw in ({}, {"image_codec": "zstd-dict:3"}, {"frames_per_chunk": 4}):
+        files = {}
+        for threads in (1, 2):
+            monkeypatch.setattr(_direct, "ENCODE_THREADS", threads)
+            p = tmp_path / f"{len(files)}-{sorted(kw.items())}.zarr"
+            with Store.create(p, **kw) as st, st.operation("t"):
+                for e in eps:
+                    st.append_episode(e)
+            root = p / "data" / "obs" / "agentview_image" / "c"
+            files[threads] = {f.relative_to(root): f.read_bytes() for f in sorted(root.rglob("*")) if f.is_file()}
+            np.testing.assert_array_equal(Store.open(p).array(IMG)[:], _frames(eps))
+        assert len(files[1]) >= 2 and files[1] == files[2], kw

@@ -28,6 +28,8 @@ import zstandard
 from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
 
 EMPTY = np.uint64(2**64 - 1)
+ENCODE_THREADS = max(1, min(os.cpu_count() or 1, 8))  # chunks of one append compressed at once
+ENCODE_BATCH = 64  # chunks planned, compressed together, then placed (bounds the encoded bytes held)
 
 
 def _bytes_ok(codec: object) -> bool:
@@ -104,6 +106,16 @@ class _Layout:
     def encode(self, rows: np.ndarray) -> bytes:
         raw = np.ascontiguousarray(rows, dtype=self.dtype)
         return self._cctx.compress(raw.data) if self._cctx is not None else raw.tobytes()
+
+    def encode_many(self, blocks: list[np.ndarray]) -> list[bytes]:
+        """``encode`` of each block, the blocks compressed on up to :data:`ENCODE_THREADS` threads
+        at once (zstd's own, outside the GIL); the bytes are the same as one by one."""
+        threads = min(len(blocks), ENCODE_THREADS)
+        if self._cctx is None or threads < 2:
+            return [self.encode(b) for b in blocks]
+        raws = [np.ascontiguousarray(b, dtype=self.dtype) for b in blocks]
+        out = self._cctx.multi_compress_to_buffer([r.data for r in raws], threads=threads)
+        return [out[i].tobytes() for i in range(len(raws))]
 
     def decode(self, data: bytes) -> np.ndarray:
         raw = self._dctx.decompress(data, max_output_size=self.chunk_nbytes) if self._dctx is not None else data
@@ -264,33 +276,43 @@ class DirectAppender:
             self._partial = lay.decode(blob)[:rem].copy() if rem else None
 
     def append(self, rows: np.ndarray | None, n: int) -> None:
-        """Append ``n`` rows (``rows`` of shape (n, *row)); ``None`` appends fill values."""
+        """Append ``n`` rows (``rows`` of shape (n, *row)); ``None`` appends fill values.
+
+        The rows are cut into chunks (the first one completing a partly filled chunk), up to
+        :data:`ENCODE_BATCH` chunks are compressed together (:meth:`_Layout.encode_many`), then
+        placed in order, each shard file replaced when it fills."""
         lay = self.lay
         r = lay.rows_per_chunk
         if rows is not None:
             rows = np.asarray(rows, dtype=lay.dtype)
         pos = 0
         while pos < n:
-            have = self._partial.shape[0] if self._partial is not None else 0
-            take = min(r - have, n - pos)
-            new = rows[pos : pos + take] if rows is not None else np.broadcast_to(lay.fill, (take, *lay.row_shape))
-            block = np.concatenate([self._partial, new]) if self._partial is not None else new
-            c = self.end // r  # global chunk number being filled
-            j = c % lay.chunks_per_file
-            if block.shape[0] == r:
-                self._encoded[j] = lay.encode(block)
-                self._partial = None
-            else:
-                padded = lay.empty_chunk()
-                padded[: block.shape[0]] = block
-                self._encoded[j] = lay.encode(padded)
-                self._partial = np.array(block)
-            self.end += take
-            pos += take
-            if self.end % lay.rows_per_file == 0:
-                self._flush()
-                self._encoded = {}
-                self._file_no += 1
+            blocks: list[np.ndarray] = []
+            takes: list[int] = []
+            partial = self._partial
+            while pos < n and len(blocks) < ENCODE_BATCH:
+                have = partial.shape[0] if partial is not None else 0
+                take = min(r - have, n - pos)
+                new = rows[pos : pos + take] if rows is not None else np.broadcast_to(lay.fill, (take, *lay.row_shape))
+                block = np.concatenate([partial, new]) if partial is not None else new
+                if block.shape[0] == r:
+                    blocks.append(block)
+                    partial = None
+                else:
+                    padded = lay.empty_chunk()
+                    padded[: block.shape[0]] = block
+                    blocks.append(padded)
+                    partial = np.array(block)
+                takes.append(take)
+                pos += take
+            for data, take in zip(lay.encode_many(blocks), takes, strict=True):
+                self._encoded[(self.end // r) % lay.chunks_per_file] = data
+                self.end += take
+                if self.end % lay.rows_per_file == 0:
+                    self._flush()
+                    self._encoded = {}
+                    self._file_no += 1
+            self._partial = partial
         if self.end % lay.rows_per_file:
             self._flush()
 
