@@ -208,11 +208,18 @@ def codec_candidates(frames: dict[str, np.ndarray], quick: bool) -> dict[str, Ca
         add("zstd:3 fpc8 time-delta", _zstd(3, 8, time_inner, tdelta=True))
         add("blosc-zstd:3 bitshuffle fpc1", _blosc(1, 2))
         add("blosc-zstd:3 bitshuffle fpc4", _blosc(4, 2))
-    dicts: dict[str, zstandard.ZstdCompressionDict] = {}
-    for cam, fr in frames.items():  # one dictionary per stream, trained on every 8th sample frame
-        samples = [fr[i].tobytes() for i in range(0, fr.shape[0], 8)][:2000]
-        dicts[cam] = zstandard.train_dictionary(112_640, samples, level=3)
+    def trained(size: int) -> dict[str, zstandard.ZstdCompressionDict]:
+        """One dictionary per stream, trained on every 8th sample frame."""
+        return {cam: zstandard.train_dictionary(size, [fr[i].tobytes() for i in range(0, fr.shape[0], 8)][:2000],
+                                                level=3) for cam, fr in frames.items()}
+
+    dicts = trained(112_640)
     c["zstd:3 fpc1 + trained dictionary"] = lambda cam, shape: _zstd(3, 1, dict_data=dicts[cam])(shape)
+    if not quick:  # smaller dictionaries: less to keep in cache per decode, less shared context
+        for kib in (16, 32, 64):
+            d_k = trained(kib * 1024)
+            c[f"zstd:3 fpc1 + trained dictionary {kib} KiB"] = functools.partial(
+                lambda cam, shape, d: _zstd(3, 1, dict_data=d[cam])(shape), d=d_k)
     if not quick:
         for name in ("png", "webp-lossless", "jpegxl-lossless"):
             add(f"imagecodecs {name}", _image(name))

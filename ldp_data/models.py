@@ -22,14 +22,15 @@ SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 """Versions this code opens: 1 (text in zarr-python's ``string`` type) read-only until migrated."""
 
-DEFAULT_IMAGE_CODEC = "zstd:3"
+DEFAULT_IMAGE_CODEC = "zstd-dict:3"
 DEFAULT_FRAMES_PER_CHUNK = 1
-"""Image layout of new stores: one frame per zstd-3 inner chunk (zarr core codecs only). Measured
-on real 84x84 robosuite renders (``bench/bench_layout.py``, docs/store-format.md#choosing-an-image-layout):
-4 frames per chunk is 0.74x the PNG-per-frame size instead of 1.16x and reads 9-step windows
-1.55x faster, but random single steps 0.29x as fast; no zarr-core layout met both the size and
-the access goal. The optional ``zstd-dict:3`` codec (one frame per chunk with a per-camera
-dictionary) is 0.66x PNG at 0.78x the random-step rate and 1.07x the window rate."""
+"""Image layout of new stores: one frame per inner chunk, zstd-3 with a dictionary per camera
+trained on its first episode (``store/zstd_dict.py``). Measured on real 84x84 robosuite renders
+(``bench/bench_layout.py``, docs/store-format.md#choosing-an-image-layout) it is the only layout
+both near the PNG-per-frame size goal and fast at random frames: 0.62-0.66x PNG (plain one-frame
+zstd-3: 1.14-1.16x) at ~1.15x the decode time of a frame. Its codec is not a zarr core codec:
+zarr-python reads it once ldp-data is installed (``zarr.codecs`` entry point); ``zstd:3`` is the
+layout any zarr v3 reader opens (e.g. tensorstore)."""
 
 
 class StreamSpec(BaseModel):
@@ -45,8 +46,9 @@ class StreamSpec(BaseModel):
     rate_hz: float | None = None
     source: str | None = Field(default=None, description="where the first episode's stream came from")
     resize: str | None = Field(default=None, description="resize filter applied on ingest, if any")
-    codec: str = Field(description="compression codec, e.g. 'zstd:3', 'none', 'blosc-lz4:5', or 'zstd-dict:3' (zstd "
-                                   "with a dictionary in the array's metadata: the optional codec ldp_data.zstd_dict)")
+    codec: str = Field(description="compression codec, e.g. 'zstd-dict:3' (images' default: zstd with a dictionary "
+                                   "in the array's metadata, the codec ldp_data.zstd_dict), 'zstd:3', 'none', "
+                                   "'blosc-lz4:5'")
     frames_per_chunk: int = Field(default=1, description="steps per inner chunk")
     steps_per_shard: int | None = Field(default=None, description="steps per shard file (images)")
     derived_from: dict[str, Any] | None = Field(

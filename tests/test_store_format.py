@@ -141,7 +141,9 @@ def test_tensorstore_reads_every_array_of_a_store_with_every_stream_kind(store_p
             ep.streams["action"][-1] = np.nan  # a final observation without an action
         return ep
 
-    with Store.create(store_path, steps_per_shard=8) as st, st.operation("ingest", {"n": 40}):
+    # images in zstd:3, the layout of zarr core codecs that any zarr v3 reader opens (the default
+    # zstd-dict codec is read by zarr-python with ldp-data installed: tests/test_store_layout.py)
+    with Store.create(store_path, steps_per_shard=8, image_codec="zstd:3") as st, st.operation("ingest", {"n": 40}):
         for i in range(40):
             st.append_episode(make(i))
     # reopened: appends continue partly filled chunks; past one batch of pending rows (64); the

@@ -24,31 +24,53 @@ def _frames(eps: list[Episode], name: str = IMG) -> np.ndarray:
     return np.concatenate([e.streams[name] for e in eps])
 
 
-@pytest.mark.parametrize("fpc", [None, 4])
-def test_layouts_plain_zarr_reads_bit_exact(tmp_path: Path, fpc: int | None) -> None:
-    """The default (one frame per zstd-3 chunk) and multi-frame chunks, whose chunks run across
-    episode boundaries: ldp-data's direct path writes what plain zarr-python reads."""
-    import zarr
+PLAIN_ZARR = """
+import json, sys, numpy as np, zarr
+np.save(sys.argv[2], zarr.open_array(sys.argv[1], mode="r")[:])
+print(json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in ("ldp_data", "ldp_models"))))
+"""
+
+
+@pytest.mark.parametrize("codec,fpc", [(None, None), ("zstd:3", None), ("zstd:3", 4)])
+def test_layouts_plain_zarr_reads_bit_exact(tmp_path: Path, codec: str | None, fpc: int | None) -> None:
+    """The default (one frame per chunk, zstd-3 with a per-camera dictionary), one-frame and
+    multi-frame chunks of zarr core codecs, whose chunks run across episode boundaries:
+    ldp-data's direct path writes what plain zarr-python reads, in a process that imports no
+    ldp-data code itself (the installed package's ``zarr.codecs`` entry point brings the
+    dictionary codec; zarr core codecs need nothing)."""
+    import json
+    import subprocess
+    import sys
+
     from zarr.codecs import ShardingCodec, ZstdCodec
 
+    from ldp_data.store.zstd_dict import ZstdDictCodec
+
     eps = [make_episode(n, seed=i) for i, n in enumerate((5, 1, 13, 7, 4))]  # odd lengths: chunks span episodes
-    kw = {} if fpc is None else {"frames_per_chunk": fpc}
+    kw = {k: v for k, v in (("image_codec", codec), ("frames_per_chunk", fpc)) if v is not None}
     with Store.create(tmp_path / "s.zarr", **kw) as st, st.operation("t"):
         for e in eps:
             st.append_episode(e)
     st = Store.open(tmp_path / "s.zarr")
     spec = st.stream_specs[IMG]
-    want_fpc = DEFAULT_FRAMES_PER_CHUNK if fpc is None else fpc
-    assert (spec.codec, spec.frames_per_chunk) == (DEFAULT_IMAGE_CODEC, want_fpc)
-    assert (DEFAULT_IMAGE_CODEC, DEFAULT_FRAMES_PER_CHUNK) == ("zstd:3", 1)
+    want_codec, want_fpc = codec or DEFAULT_IMAGE_CODEC, fpc or DEFAULT_FRAMES_PER_CHUNK
+    assert (spec.codec, spec.frames_per_chunk) == (want_codec, want_fpc)
+    assert (DEFAULT_IMAGE_CODEC, DEFAULT_FRAMES_PER_CHUNK) == ("zstd-dict:3", 1)
     arr = st.array(IMG)
     (shard,) = arr.metadata.codecs
     assert isinstance(shard, ShardingCodec) and shard.chunk_shape[0] == want_fpc
-    assert isinstance(list(shard.codecs)[-1], ZstdCodec) and list(shard.codecs)[-1].level == 3
+    inner = list(shard.codecs)[-1]
+    assert isinstance(inner, ZstdDictCodec if want_codec == "zstd-dict:3" else ZstdCodec) and inner.level == 3
     assert supported(arr, tmp_path / "s.zarr")  # ldp-data's direct reader and appender take it
     want = _frames(eps)
-    plain = zarr.open_array(str(tmp_path / "s.zarr" / "data" / "obs" / "agentview_image"), mode="r")
-    np.testing.assert_array_equal(plain[:], want)
+    out = tmp_path / "plain.npy"
+    proc = subprocess.run([sys.executable, "-c", PLAIN_ZARR,
+                           str(tmp_path / "s.zarr" / "data" / "obs" / "agentview_image"), str(out)],
+                          capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    np.testing.assert_array_equal(np.load(out), want)
+    loaded = json.loads(proc.stdout.splitlines()[-1])  # ldp-data code zarr loaded by itself
+    assert ("ldp_data.store.zstd_dict" in loaded) == (want_codec == "zstd-dict:3"), loaded
     for i in np.random.default_rng(0).permutation(len(want)):
         np.testing.assert_array_equal(st.read_frame(IMG, int(i)), want[i])
     for i, e in enumerate(eps):
@@ -60,7 +82,7 @@ def test_tensorstore_reads_multi_frame_chunks(tmp_path: Path) -> None:
     the 4-frame layout (zarr core codecs too)."""
     ts = pytest.importorskip("tensorstore")
     eps = [make_episode(n, seed=i) for i, n in enumerate((6, 3, 9))]
-    with Store.create(tmp_path / "s.zarr", frames_per_chunk=4) as st, st.operation("t"):
+    with Store.create(tmp_path / "s.zarr", frames_per_chunk=4, image_codec="zstd:3") as st, st.operation("t"):
         for e in eps:
             st.append_episode(e)
     arr = ts.open({"driver": "zarr3", "kvstore": {"driver": "file", "path": str(tmp_path / "s.zarr" / "data" / "obs" / "agentview_image")}},
@@ -168,3 +190,35 @@ def test_parallel_chunk_encoding_writes_the_same_bytes(tmp_path: Path, monkeypat
             files[threads] = {f.relative_to(root): f.read_bytes() for f in sorted(root.rglob("*")) if f.is_file()}
             np.testing.assert_array_equal(Store.open(p).array(IMG)[:], _frames(eps))
         assert len(files[1]) >= 2 and files[1] == files[2], kw
+
+
+def test_dictionary_codec_reads_arrays_written_with_a_trained_dictionary(tmp_path: Path) -> None:
+    """Arrays written before ``dict_type`` existed hold a trained dictionary and no dict_type in
+    their configuration: they still round-trip (zstd reads the dictionary as trained), and new
+    configurations say ``raw`` and hold evenly spaced frames of the sample."""
+    import json
+
+    import zarr
+    import zstandard
+
+    from ldp_data.store.zstd_dict import DICT_BYTES, ZstdDictCodec, sample_dictionary
+
+    rng = np.random.default_rng(0)
+    frames = np.repeat(rng.integers(0, 256, (1, 16, 16, 3), dtype=np.uint8), 40, axis=0)
+    frames[:, :4] = rng.integers(0, 256, (40, 4, 16, 3), dtype=np.uint8)
+    trained = zstandard.train_dictionary(4096, [f.tobytes() for f in frames], level=3).as_bytes()
+    old = ZstdDictCodec(level=3, dictionary=trained)
+    assert "dict_type" not in old.to_dict()["configuration"]
+    arr = zarr.create_array(str(tmp_path / "old.zarr"), shape=frames.shape, chunks=(1, 16, 16, 3), dtype="uint8",
+                            compressors=[old])
+    arr[:] = frames
+    meta = json.loads((tmp_path / "old.zarr" / "zarr.json").read_text())
+    assert "dict_type" not in meta["codecs"][1]["configuration"]
+    np.testing.assert_array_equal(zarr.open_array(str(tmp_path / "old.zarr"), mode="r")[:], frames)
+    raw = sample_dictionary(frames)
+    per = frames[0].nbytes
+    assert len(raw) == per * min(8, DICT_BYTES // per) and raw[:per] == frames[0].tobytes()
+    assert raw[-per:] == frames[-1].tobytes()  # evenly spaced: first to last
+    assert ZstdDictCodec(level=3, dictionary=raw, dict_type="raw").to_dict()["configuration"]["dict_type"] == "raw"
+    with pytest.raises(ValueError, match="dict_type"):
+        ZstdDictCodec(level=3, dictionary=raw, dict_type="trained")

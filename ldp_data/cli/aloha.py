@@ -9,6 +9,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ldp_data.cli._common import console, print_json, print_warnings
+from ldp_data.models import DEFAULT_IMAGE_CODEC
 
 StoreOpt = Annotated[Path, typer.Option("--store", "-s", help="Store directory (created if missing).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
@@ -68,8 +69,9 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             list[str] | None, typer.Option("--tag", help="Extra tag for every episode (repeatable).")
         ] = None,
         image_codec: Annotated[
-            str, typer.Option("--image-codec", help="For a new store: zstd:N | blosc-lz4:N.")
-        ] = "zstd:3",
+            str, typer.Option("--image-codec", help="For a new store: zstd-dict:N (default) | zstd:N (zarr core "
+                              "codecs) | blosc-lz4:N.")
+        ] = DEFAULT_IMAGE_CODEC,
         workers: Annotated[int, typer.Option(
             "--workers", "-j", help="Read, decode (JPEG), resize and hash episodes on: 0 this thread, 1 one reader "
             "thread, N>=2 N processes, one file each (episodes are still appended in file order).")] = 1,

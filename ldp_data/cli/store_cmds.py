@@ -9,6 +9,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ldp_data.cli._common import console, print_json, print_warnings
+from ldp_data.models import DEFAULT_IMAGE_CODEC
 
 StoreArg = Annotated[Path, typer.Option("--store", "-s", help="Store directory (created if missing).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
@@ -77,12 +78,12 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         task: Annotated[str | None, typer.Option("--task", help="Task name (default: env_args.env_name).")] = None,
         tag: Annotated[list[str] | None, typer.Option("--tag", help="Extra tag for every episode (repeatable).")] = None,
         image_codec: Annotated[str, typer.Option(
-            "--image-codec", help="For a new store: zstd:N (lossless) | none (raw frames) | zstd-dict:N (zstd with a "
-            "dictionary per camera, best with --frames-per-chunk 1; zarr-python reads it only with ldp_data's codec: "
-            "docs/store-format.md).")] = "zstd:3",
+            "--image-codec", help="For a new store: zstd-dict:N (the default: zstd with a dictionary per camera, "
+            "smallest at one frame per chunk; zarr-python reads it with ldp-data installed) | zstd:N (zarr core codecs "
+            "only: any zarr v3 reader) | none (raw frames): docs/store-format.md.")] = DEFAULT_IMAGE_CODEC,
         frames_per_chunk: Annotated[int, typer.Option(
             "--frames-per-chunk", help="For a new store: consecutive frames per compressed image chunk (1: fastest random "
-            "frames, 1.16x PNG size on real renders; 4: 0.74x PNG, faster 9-step windows, random frames 3.5x slower).")] = 1,
+            "frames; with zstd:3, 4 is 0.74x PNG instead of 1.16x, random frames 2-3.5x slower).")] = 1,
         state_only: Annotated[bool, typer.Option(
             "--state-only", help="Accept files without obs/ (states and actions only); default: refuse them.")] = False,
         shard_index: ShardIndexOpt = None,

@@ -78,8 +78,8 @@ def _now() -> str:
 def make_codec(spec: str, sample: np.ndarray | None = None) -> Any:
     """``'zstd:3'``, ``'blosc-lz4:5'``, ``'blosc-zstd:3'`` → a zarr v3 bytes-to-bytes codec;
     ``'none'`` → no compression (raw frames: the fastest random reads, the largest store);
-    ``'zstd-dict:3'`` → zstd with a dictionary trained on ``sample`` (the stream's first rows;
-    ``store/zstd_dict.py``: not a zarr core codec, so optional)."""
+    ``'zstd-dict:3'`` → zstd with a raw-content dictionary of frames of ``sample`` (the stream's
+    first rows; ``store/zstd_dict.py``: not a zarr core codec)."""
     name, _, level_s = spec.partition(":")
     if name == "none":
         return None
@@ -90,9 +90,10 @@ def make_codec(spec: str, sample: np.ndarray | None = None) -> Any:
     if name == "zstd":
         return ZstdCodec(level=level)
     if name == "zstd-dict":
-        from ldp_data.store.zstd_dict import ZstdDictCodec, train
+        from ldp_data.store.zstd_dict import ZstdDictCodec, sample_dictionary
 
-        return ZstdDictCodec(level=level, dictionary=train(sample, level) if sample is not None else b"\0" * 8)
+        return ZstdDictCodec(level=level, dictionary=sample_dictionary(sample if sample is not None else np.zeros(0)),
+                             dict_type="raw")
     if name.startswith("blosc-"):
         return BloscCodec(cname=name[6:], clevel=level, shuffle="noshuffle")
     raise StoreError(f"unknown codec '{spec}' (use zstd:N, zstd-dict:N, none, blosc-lz4:N or blosc-zstd:N)")

@@ -1,28 +1,36 @@
-"""``ldp_data.zstd_dict``: zstd with a dictionary kept in the array's metadata (an optional
-image layout, ``--image-codec zstd-dict:N``).
+"""``ldp_data.zstd_dict``: zstd with a dictionary kept in the array's metadata (the default image
+layout, ``--image-codec zstd-dict:N``).
 
 One frame per chunk compresses poorly on its own: most of a frame (the table, the robot, the
 background) is in every other frame of the same camera, but a one-frame zstd chunk cannot refer
 to them. A zstd *dictionary* trained on a sample of the stream's frames gives every chunk that
 shared context, so one-frame chunks compress like multi-frame ones (on real 84x84 robosuite
-renders: 0.65x the PNG-per-frame size, against 1.14x for plain one-frame zstd chunks and 0.73x
-for the default 4-frame chunks) while a random frame still costs one small decompression.
+renders: 0.62-0.66x the PNG-per-frame size, against 1.14-1.16x for plain one-frame zstd chunks and
+0.73x for 4-frame chunks) while a random frame still costs one small decompression (~1.15x the
+time of a plain one).
 
-The dictionary is trained when the stream is created, on the frames of the first episode that
-has it (``zstandard.train_dictionary``; a raw-content dictionary of evenly spaced sample frames
-when there are too few to train on), and stored base64-encoded in the codec's configuration in
-the array's ``zarr.json``, so the array is self-contained.
+The dictionary is made when the stream is created, from the first episode that has it: the raw
+bytes of up to :data:`DICT_FRAMES` evenly spaced frames of it, about :data:`DICT_BYTES` in all (a
+*raw-content* dictionary, ``dict_type: raw``: each chunk may refer to whole earlier frames).
+Measured on real renders this is as small as a dictionary trained by ``zstandard.train_dictionary``
+on frames of the whole file, and far smaller than one trained on a short first episode (a
+44-step first episode: 2,240 against 4,959 B per agentview frame). It is stored base64-encoded in
+the codec's configuration in the array's ``zarr.json``, so the array is self-contained. (Arrays
+written before ``dict_type`` existed hold a trained dictionary, read as zstd reads any dictionary
+it is given.)
 
-This is not a zarr core codec: zarr-python reads such an array once this module is imported
-(``import ldp_data.store.zstd_dict`` registers it; an installed ldp-data also declares it under
-the ``zarr.codecs`` entry point); other zarr implementations do not. The default layout stays
-plain ``zstd``.
+This is not a zarr core codec: zarr-python reads such an array once this codec is registered,
+which an installed ldp-data does through the ``zarr.codecs`` entry point (no import needed;
+``import ldp_data.store.zstd_dict`` registers it by hand); other zarr implementations
+(tensorstore, zarr in other languages) do not, and read stores made with ``--image-codec zstd:3``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import base64
+import hashlib
+import threading
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -37,22 +45,32 @@ if TYPE_CHECKING:
     from zarr.core.buffer import Buffer
 
 NAME = "ldp_data.zstd_dict"
-DICT_BYTES = 112_640  # zstd's default dictionary size (110 KiB)
+DICT_BYTES = 112_640  # about this many bytes of frames (zstd's default dictionary size, 110 KiB) ...
+DICT_FRAMES = 8  # ... in at most this many frames, and at least one whole frame
+_DICT_TYPES = {"auto": zstandard.DICT_TYPE_AUTO, "raw": zstandard.DICT_TYPE_RAWCONTENT}
+_LOCAL = threading.local()  # per thread: (kind, codec key) -> zstd context
 
 
 @dataclass(frozen=True)
 class ZstdDictCodec(BytesBytesCodec):
-    """zstd at ``level`` with ``dictionary`` (a zstd dictionary, trained or raw content)."""
+    """zstd at ``level`` with ``dictionary``: raw content (``dict_type="raw"``: what new arrays
+    hold) or, with ``"auto"``, whatever zstd makes of the bytes (a trained dictionary)."""
 
     is_fixed_size = False
     level: int
     dictionary: bytes
+    dict_type: str
 
-    def __init__(self, *, level: int = 3, dictionary: bytes | str) -> None:
+    def __init__(self, *, level: int = 3, dictionary: bytes | str, dict_type: str = "auto") -> None:
         if isinstance(dictionary, str):
             dictionary = base64.b64decode(dictionary)
+        if dict_type not in _DICT_TYPES:
+            raise ValueError(f"{NAME}: dict_type must be one of {', '.join(_DICT_TYPES)}, got {dict_type!r}")
         object.__setattr__(self, "level", int(level))
         object.__setattr__(self, "dictionary", bytes(dictionary))
+        object.__setattr__(self, "dict_type", dict_type)
+        key = (self.level, dict_type, hashlib.blake2b(self.dictionary, digest_size=16).digest())
+        object.__setattr__(self, "_key", key)  # names this codec's contexts in _LOCAL
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ZstdDictCodec:
@@ -60,11 +78,27 @@ class ZstdDictCodec(BytesBytesCodec):
         return cls(**config)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"name": NAME, "configuration": {"level": self.level,
-                                                "dictionary": base64.b64encode(self.dictionary).decode("ascii")}}
+        config: dict[str, Any] = {"level": self.level, "dictionary": base64.b64encode(self.dictionary).decode("ascii")}
+        if self.dict_type != "auto":
+            config["dict_type"] = self.dict_type
+        return {"name": NAME, "configuration": config}
 
     def zstd_dict(self) -> zstandard.ZstdCompressionDict:
-        return zstandard.ZstdCompressionDict(self.dictionary)
+        return zstandard.ZstdCompressionDict(self.dictionary, dict_type=_DICT_TYPES[self.dict_type])
+
+    def _mine(self, kind: str) -> Any:
+        """This thread's compressor or decompressor (zstd contexts are not thread-safe; making
+        one digests the dictionary, so each thread keeps its own)."""
+        mine = getattr(_LOCAL, "contexts", None)
+        if mine is None:
+            mine = _LOCAL.contexts = {}
+        key = (kind, self._key)  # type: ignore[attr-defined]
+        ctx = mine.get(key)
+        if ctx is None:
+            if len(mine) > 64:
+                mine.clear()
+            ctx = mine[key] = self.compressor() if kind == "c" else self.decompressor()
+        return ctx
 
     def compressor(self) -> zstandard.ZstdCompressor:
         return zstandard.ZstdCompressor(level=self.level, dict_data=self.zstd_dict())
@@ -74,14 +108,14 @@ class ZstdDictCodec(BytesBytesCodec):
 
     async def _decode_single(self, chunk_bytes: Buffer, chunk_spec: ArraySpec) -> Buffer:
         def run() -> Buffer:
-            raw = self.decompressor().decompress(chunk_bytes.as_numpy_array().tobytes())
+            raw = self._mine("d").decompress(chunk_bytes.as_numpy_array().tobytes())
             return chunk_spec.prototype.buffer.from_bytes(raw)
 
         return await asyncio.to_thread(run)
 
     async def _encode_single(self, chunk_bytes: Buffer, chunk_spec: ArraySpec) -> Buffer | None:
         def run() -> Buffer:
-            return chunk_spec.prototype.buffer.from_bytes(self.compressor().compress(chunk_bytes.as_numpy_array().tobytes()))
+            return chunk_spec.prototype.buffer.from_bytes(self._mine("c").compress(chunk_bytes.as_numpy_array().tobytes()))
 
         return await asyncio.to_thread(run)
 
@@ -89,20 +123,17 @@ class ZstdDictCodec(BytesBytesCodec):
         raise NotImplementedError
 
 
-def train(frames: np.ndarray, level: int) -> bytes:
-    """A dictionary for a stream from its first frames ``(T, ...)``: trained when zstd can train
-    on them, else the raw bytes of evenly spaced frames (up to :data:`DICT_BYTES`)."""
-    frames = np.ascontiguousarray(frames)
-    samples = [f.tobytes() for f in frames]
-    try:
-        if len(samples) >= 8:
-            return zstandard.train_dictionary(DICT_BYTES, samples, level=level).as_bytes()  # type: ignore[no-any-return]
-    except zstandard.ZstdError:
-        pass
+def sample_dictionary(frames: np.ndarray) -> bytes:
+    """A raw-content dictionary for a stream from its first episode's frames ``(T, ...)``: the
+    bytes of up to :data:`DICT_FRAMES` evenly spaced frames, about :data:`DICT_BYTES` in all and
+    at least one whole frame."""
+    frames = np.asarray(frames)
+    if len(frames) == 0:
+        return bytes(8)
     per = max(frames[0].nbytes, 1)
-    k = max(1, min(len(samples), DICT_BYTES // per))
-    picks = np.linspace(0, len(samples) - 1, k).astype(int)
-    raw = b"".join(samples[i] for i in picks)[:DICT_BYTES]
+    k = max(1, min(len(frames), DICT_FRAMES, DICT_BYTES // per))
+    picks = np.linspace(0, len(frames) - 1, k).round().astype(int)
+    raw = b"".join(np.ascontiguousarray(frames[i]).tobytes() for i in picks)
     return raw if len(raw) >= 8 else raw + bytes(8 - len(raw))  # zstd wants a few bytes at least
 
 
