@@ -108,8 +108,8 @@ def count_steps(src: Path) -> tuple[int, list[str]]:
         return sum(f["data"][d]["actions"].shape[0] for d in f["data"]), lowdim
 
 
-def ingest(src: Path, store: Path) -> dict:
-    """The source into a store at the default settings (this tree's code)."""
+def ingest(src: Path, store: Path, image_codec: str | None = None) -> dict:
+    """The source into a store at the default settings, or with ``image_codec`` (this tree's code)."""
     sys.path.insert(0, str(ROOT))
     from ldp_data.sources.base import ingest_sources
     from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
@@ -118,7 +118,7 @@ def ingest(src: Path, store: Path) -> dict:
     if store.exists():
         shutil.rmtree(store)
     t = time.perf_counter()
-    with Store.create(store) as st:
+    with Store.create(store, **({"image_codec": image_codec} if image_codec else {})) as st:
         s = ingest_sources(st, [lambda: RobomimicSource(str(src), RobomimicOptions())], command="bench", args={})
     return {"seconds": time.perf_counter() - t, "steps": s.steps_added, "episodes": len(s.added)}
 
@@ -311,6 +311,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=3.0, help="time each side reads, per row and repetition")
     ap.add_argument("--baseline-tree", type=Path, help="another ldp-data checkout measured interleaved (before/after)")
     ap.add_argument("--lerobot-python", help="interpreter of an environment with lerobot (default: this one, if it has it)")
+    ap.add_argument("--compare-codec", help="also read a store of this image codec (e.g. zstd:3), as one more side")
     ap.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
     ap.add_argument("--smoke", action="store_true", help="a tiny render and short reads in a scratch directory, so CI "
                                                          "can check the script runs (the figures mean nothing)")
@@ -360,6 +361,13 @@ def run(args: argparse.Namespace) -> None:
               f"store {sum(f.stat().st_size for f in store.rglob('*') if f.is_file()) / 1e6:.1f} MB "
               f"(source {source.stat().st_size / 1e6:.1f} MB)", file=log)
         here = list(sides)
+        if args.compare_codec:
+            other = OUT / f"{source.stem}.{args.compare_codec.replace(':', '')}.zarr"
+            ing_other = ingest(source, other, args.compare_codec)
+            print(f"  also {args.compare_codec}: store {sum(f.stat().st_size for f in other.rglob('*') if f.is_file()) / 1e6:.1f} MB, "
+                  f"ingest {ing_other['steps'] / ing_other['seconds']:,.0f} steps/s (default: "
+                  f"{ing['steps'] / ing['seconds']:,.0f})", file=log)
+            here.insert(1, {"label": f"ldp-data {args.compare_codec}", "kind": "ldp", "tree": ROOT, "store": str(other)})
         if k == 0 and lr_py:
             lr_dir = OUT / f"{source.stem}.lerobot"
             t = time.perf_counter()
@@ -372,7 +380,7 @@ def run(args: argparse.Namespace) -> None:
         for rep in range(args.reps):
             order = here[rep % len(here):] + here[: rep % len(here)]  # alternate who goes first
             for side in order:
-                a = {"store": str(store), "source": str(source), "root": side.get("root"), "lowdim": lowdim,
+                a = {"store": side.get("store", str(store)), "source": str(source), "root": side.get("root"), "lowdim": lowdim,
                      "seed": 100 + rep, "seconds": args.seconds, "n": 200000}
                 r = run_side(side, a)
                 figs[side["label"]].append(r)
@@ -383,6 +391,8 @@ def run(args: argparse.Namespace) -> None:
         summary = summarise(figs, [s["label"] for s in here if s["kind"] == "ldp"], log)
         results.append({"source": source.name, "steps": steps, "ingest": ing, "figures": figs, "ratios": summary})
         shutil.rmtree(store, ignore_errors=True)
+        if args.compare_codec:
+            shutil.rmtree(other, ignore_errors=True)
     if args.json:
         print(json.dumps({"results": results}, indent=1, default=str))
 

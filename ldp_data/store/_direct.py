@@ -10,7 +10,7 @@ same bytes directly: an appender keeps the open chunk (or shard) of its array in
 chunk is compressed once per append and written with one atomic file replace; a reader keeps
 shard indexes cached and fetches one inner chunk with one ``pread``.
 
-The optional ``ldp_data.zstd_dict`` codec (``zstd_dict.py``: zstd with a dictionary) takes the
+The ``ldp_data.zstd_dict`` codec (the default for images; ``zstd_dict.py``: zstd with a dictionary) takes the
 place of ``zstd`` the same way. Only local stores whose arrays have exactly these codec chains take this path
 (:func:`supported`); anything else goes through zarr.
 """
