@@ -206,3 +206,38 @@ def test_file_level_env_args_are_kept(make_robomimic: MakeFile, store_path: Path
     with h5py.File(path) as f:
         assert attrs["file"]["env_args"] == json.loads(f["data"].attrs["env_args"])
         assert attrs["num_samples"] == f["data/demo_0"].attrs["num_samples"]
+
+
+def test_gzip_chunks_inflated_on_threads_read_as_h5py_reads_them(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``read_dataset`` reads a gzip-only dataset chunked along time as raw chunks inflated on a
+    thread pool: the same values, dtype and shape as ``ds[()]`` for one- and multi-frame chunks
+    (a partial last chunk), and h5py's own read for every layout it does not take."""
+    import h5py
+
+    from ldp_data.sources import robomimic
+
+    monkeypatch.setattr(robomimic, "_INFLATE_MIN_BYTES", 0)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (10, 6, 5, 3), dtype=np.uint8)
+    floats = rng.standard_normal((10, 7))
+    cases = {"gzip1": dict(chunks=(1, 6, 5, 3), compression="gzip"),
+             "gzip4": dict(chunks=(4, 6, 5, 3), compression="gzip", compression_opts=9),
+             "shuffle": dict(chunks=(2, 6, 5, 3), compression="gzip", shuffle=True),
+             "split": dict(chunks=(1, 3, 5, 3), compression="gzip"),
+             "lzf": dict(chunks=(1, 6, 5, 3), compression="lzf"),
+             "plain": {}}
+    seen = []
+    real = robomimic._inflate_pool
+    monkeypatch.setattr(robomimic, "_inflate_pool", lambda: (seen.append(1), real())[1])
+    with h5py.File(tmp_path / "f.hdf5", "w") as f:
+        for name, kw in cases.items():
+            f.create_dataset(name, data=frames, **kw)
+        f.create_dataset("floats", data=floats, chunks=(3, 7), compression="gzip")
+        f.create_dataset("empty_chunks", shape=(8, 6, 5, 3), dtype=np.uint8, chunks=(1, 6, 5, 3), compression="gzip")
+    with h5py.File(tmp_path / "f.hdf5", "r") as f:
+        for name in [*cases, "floats", "empty_chunks"]:
+            seen.clear()
+            got, want = robomimic.read_dataset(f[name]), f[name][()]
+            np.testing.assert_array_equal(got, want)
+            assert got.dtype == want.dtype and got.shape == want.shape and got.flags.writeable, name
+            assert bool(seen) == (name in ("gzip1", "gzip4", "floats")), name  # which took the threaded path

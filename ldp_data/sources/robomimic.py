@@ -355,7 +355,7 @@ class RobomimicSource(EpisodeSource):
         streams: dict[str, np.ndarray] = {}
         info: dict[str, StreamInfo] = {}
         for key in keys:
-            arr = g["obs"][key][()]
+            arr = read_dataset(g["obs"][key])
             if final:
                 arr = np.concatenate([arr, g["next_obs"][key][-1:]], axis=0)
             if key.endswith("_image"):
@@ -445,3 +445,62 @@ def _ldp_export_attrs(attrs: Any) -> dict[str, Any]:
     except ValueError:
         return {}
     return d if isinstance(d, dict) else {}
+
+
+# -- reading gzip-chunked image datasets on both cores ----------------------------------------------
+_INFLATE_MIN_BYTES = 1 << 20  # smaller datasets: h5py's own read is as fast
+_INFLATE_POOL: tuple[int, Any] | None = None
+
+
+def _inflate_pool() -> Any:
+    """Threads for inflating chunks (zlib releases the GIL; a new pool after a fork)."""
+    global _INFLATE_POOL
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    if _INFLATE_POOL is None or _INFLATE_POOL[0] != os.getpid():
+        _INFLATE_POOL = (os.getpid(), ThreadPoolExecutor(max_workers=max(2, min(4, os.cpu_count() or 1)),
+                                                         thread_name_prefix="ldp-inflate"))
+    return _INFLATE_POOL[1]
+
+
+def read_dataset(ds: h5py.Dataset) -> np.ndarray:
+    """``ds[()]``, for a large gzip-only dataset chunked along its first axis read as raw chunks
+    (``read_direct_chunk``) and inflated with zlib on a few threads: h5py inflates while holding
+    the GIL, one chunk after another, which is most of an image ingest's reading time (robomimic's
+    image files and rollouts are gzip-chunked frame by frame). Anything else — other filters,
+    chunks split along other axes, missing chunks — is read by h5py as usual; the values are the
+    same either way."""
+    import zlib
+
+    chunks = ds.chunks
+    if (chunks is None or ds.nbytes < _INFLATE_MIN_BYTES or set(ds._filters) != {"gzip"} or ds.ndim < 1
+            or tuple(chunks[1:]) != tuple(ds.shape[1:]) or ds.dtype.kind not in "biuf" or ds.dtype.byteorder == ">"):
+        return ds[()]  # type: ignore[no-any-return]
+    n, rows = int(ds.shape[0]), int(chunks[0])
+    per_chunk = rows * int(np.prod(ds.shape[1:], dtype=np.int64)) * ds.dtype.itemsize
+    zeros = (0,) * (ds.ndim - 1)
+    if ds.id.get_num_chunks() != -(-n // rows):
+        return ds[()]  # chunks never written (they read as the fill value)
+    try:
+        raw = [ds.id.read_direct_chunk((i, *zeros)) for i in range(0, n, rows)]
+    except (KeyError, OSError, RuntimeError, ValueError):
+        return ds[()]
+    if any(mask for mask, _ in raw):
+        return ds[()]  # a chunk stored with its filter skipped
+
+    buf = bytearray(len(raw) * per_chunk)
+    view = memoryview(buf)
+
+    def inflate(k: int) -> None:
+        out = zlib.decompress(raw[k][1])
+        if len(out) != per_chunk:
+            raise ValueError(f"chunk inflates to {len(out)} bytes, not {per_chunk}")
+        view[k * per_chunk : (k + 1) * per_chunk] = out
+
+    try:
+        list(_inflate_pool().map(inflate, range(len(raw))))
+    except (zlib.error, ValueError):
+        return ds[()]  # not what the filter pipeline says: let h5py read (and report) it
+    arr = np.frombuffer(buf, dtype=ds.dtype.newbyteorder("<")).reshape(-1, *ds.shape[1:])
+    return arr[:n].astype(ds.dtype, copy=False)
