@@ -209,13 +209,20 @@ def test_eval_cli_with_workers_matches_one_process(tiny_run: Path, tmp_path: Pat
     assert one["per_episode"] == two["per_episode"] and [p["seed"] for p in two["per_episode"]] == [7, 8]
     assert one["ci95"] == two["ci95"] and len(two["ci95"]) == 2
     # the same episodes written back (the policy's float maths may differ in the last bits with
-    # the thread count, so streams are compared to a tolerance and hashes are not compared)
+    # the thread count, so streams are compared to a tolerance and hashes are not compared:
+    # actions ~1e-6 apart move the arm ~1e-8 m, which can round a rendered pixel one level the
+    # other way — seen on one machine, 1 pixel of 49,152 — so frames may differ by one level in
+    # at most 0.1 % of their pixels; any other change of episode, seed or step moves thousands)
     a, st = Store.open(tmp_path / "eval1.zarr"), Store.open(tmp_path / "eval2.zarr")
     for ra, rb in zip(a.episodes(), st.episodes(), strict=True):
         assert ra.model_dump(exclude={"content_hash"}) == rb.model_dump(exclude={"content_hash"})
         xa, xb = a.read_episode(ra.id), st.read_episode(rb.id)
         assert set(xa) == set(xb)
         for k in xa:
+            if xa[k].dtype == np.uint8 and xa[k].ndim == 4:  # rendered frames
+                diff = np.abs(xb[k].astype(int) - xa[k].astype(int))
+                assert diff.max() <= 1 and (diff > 0).mean() <= 1e-3, (k, diff.max(), int((diff > 0).sum()))
+                continue
             np.testing.assert_allclose(xb[k].astype(float), xa[k].astype(float), atol=1e-4, err_msg=k)
     assert st.n_episodes == 2 and all("eval" in r.tags and r.has_actions for r in st.episodes())
     assert [r.command for r in st.provenance()] == ["eval"]
