@@ -42,6 +42,7 @@ SMALL_BATCH = 2  # steps: a batch this small reads frame by frame in the calling
 PARALLEL_MIN = 4  # chunks: below this a read decodes in the calling thread (pool hand-off costs more)
 _MAX_READ = 8 << 20  # bytes: the longest single read of adjacent chunks
 _WAVE_FILES = 128  # distinct files of one reader opened per wave (its descriptor LRU holds 256)
+_CHUNK_COST = 1024  # bytes: what one more chunk costs to decode, beside its compressed size
 
 
 def lowdim_budget() -> int:
@@ -309,18 +310,20 @@ def _decode(tasks: list[_Task]) -> None:
     if len(tasks) < PARALLEL_MIN or len(reads) == 1 and len(tasks) < 2 * PARALLEL_MIN:
         _run_all(reads)
         return
-    if len(reads) < read_threads():  # few long reads (windows): split them so every thread has work
-        reads = [_Read(r.fd, t.off, t.nbytes, [t]) if r.off >= 0 else _Read(r.fd, -1, 0, [t])
-                 for r in reads for t in r.tasks] if len(reads) == 1 else reads
-    n = min(read_threads(), len(reads))
-    share = sum(len(r.tasks) for r in reads) / n
-    groups: list[list[_Read]] = [[]]
-    count = 0
-    for r in reads:  # consecutive reads, about the same number of chunks per thread
-        if count >= share * len(groups) and len(groups) < n:
-            groups.append([])
-        groups[-1].append(r)
-        count += len(r.tasks)
+    # consecutive chunks (in file order), about the same decode cost per thread — compressed bytes
+    # plus a fixed cost per chunk (a window's chunks of a static camera decode several times
+    # faster than a moving one's) — each thread's share fetched with as few reads as it allows
+    ordered = [t for r in reads for t in r.tasks]
+    n = min(read_threads(), len(ordered))
+    total = sum(t.nbytes + _CHUNK_COST for t in ordered)
+    shares: list[list[_Task]] = [[]]
+    done = 0
+    for t in ordered:
+        if done >= total * len(shares) / n and len(shares) < n:
+            shares.append([])
+        shares[-1].append(t)
+        done += t.nbytes + _CHUNK_COST
+    groups = [_coalesce(g) for g in shares if g]
     futures = [_pool().submit(_run_all, g) for g in groups[1:]]
     _run_all(groups[0])  # the calling thread takes a share too
     for f in futures:
