@@ -174,11 +174,11 @@ def test_dictionary_layout_is_bit_exact_smaller_and_readable_with_the_codec_regi
 def test_parallel_chunk_encoding_writes_the_same_bytes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """An append compresses its chunks together on several zstd threads, in batches that cross
     shard files: every chunk file is byte-for-byte what one-by-one encoding writes, also for the
-    dictionary codec and a multi-frame layout whose first chunk completes a partly filled one."""
+    core zstd codec and a multi-frame layout whose first chunk completes a partly filled one."""
     from ldp_data.store import _direct
 
     eps = [make_episode(n, seed=i) for i, n in enumerate((3, 300, 70))]  # 300 > one batch and one shard
-    for kw in ({}, {"image_codec": "zstd-dict:3"}, {"frames_per_chunk": 4}):
+    for kw in ({}, {"image_codec": "zstd:3"}, {"frames_per_chunk": 4}):  # default (zstd-dict), core zstd, 4-frame
         files = {}
         for threads in (1, 2):
             monkeypatch.setattr(_direct, "ENCODE_THREADS", threads)
