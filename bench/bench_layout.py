@@ -185,7 +185,10 @@ def _image(name: str) -> Callable[[tuple[int, ...]], Codec] | None:
     return make
 
 
-def codec_candidates(frames: dict[str, np.ndarray], quick: bool) -> dict[str, Callable[[str, tuple[int, ...]], Codec]]:
+def codec_candidates(frames: dict[str, np.ndarray], quick: bool,
+                     first: dict[str, np.ndarray] | None = None) -> dict[str, Callable[[str, tuple[int, ...]], Codec]]:
+    """Every codec of the table; ``first`` (each camera's first-episode frames) adds the store's
+    own default, a raw-content dictionary of evenly spaced frames of that episode."""
     planar = (0, 3, 1, 2)  # T,C,H,W: zarr's transpose codec, a core v3 codec
     time_inner = (1, 2, 3, 0)  # H,W,C,T
     c: dict[str, Callable[[str, tuple[int, ...]], Codec]] = {}
@@ -215,6 +218,13 @@ def codec_candidates(frames: dict[str, np.ndarray], quick: bool) -> dict[str, Ca
 
     dicts = trained(112_640)
     c["zstd:3 fpc1 + trained dictionary"] = lambda cam, shape: _zstd(3, 1, dict_data=dicts[cam])(shape)
+    if first:
+        sys.path.insert(0, str(ROOT))
+        from ldp_data.store.zstd_dict import sample_dictionary
+
+        raw = {cam: zstandard.ZstdCompressionDict(sample_dictionary(fr), dict_type=zstandard.DICT_TYPE_RAWCONTENT)
+               for cam, fr in first.items()}
+        c["zstd:3 fpc1 + raw dictionary of episode 1 (default)"] = lambda cam, shape: _zstd(3, 1, dict_data=raw[cam])(shape)
     if not quick:  # smaller dictionaries: less to keep in cache per decode, less shared context
         for kib in (16, 32, 64):
             d_k = trained(kib * 1024)
@@ -421,7 +431,9 @@ def main() -> None:
         frames = sample_frames(src, args.sample_steps)
         n = next(iter(frames.values())).shape[0]
         png = png_per_frame(frames)
-        cands = codec_candidates(frames, quick=args.smoke)
+        with h5py.File(src, "r") as f:
+            first = {c: f["data"][demo_names(f)[0]]["obs"][f"{c}_image"][()] for c in frames}
+        cands = codec_candidates(frames, quick=args.smoke, first=first)
         runs: dict[str, list[dict]] = {k: [] for k in cands}
         names = list(cands)
         for rep in range(args.reps):

@@ -99,6 +99,11 @@ def grow(src: Path, dst: Path, factor: int) -> None:
     tmp.rename(dst)
 
 
+def mb(path: Path) -> float:
+    """Megabytes of the files under ``path``."""
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 1e6
+
+
 def count_steps(src: Path) -> tuple[int, list[str]]:
     import h5py
 
@@ -358,13 +363,13 @@ def run(args: argparse.Namespace) -> None:
         if ing["steps"] < steps:
             print(f"  note: the store holds {ing['steps']} of the file's {steps} steps (duplicates skipped)", file=log)
         print(f"\n## {source.name}: {steps} steps, {ing['episodes']} episodes; low-dim {', '.join(lowdim)}; "
-              f"store {sum(f.stat().st_size for f in store.rglob('*') if f.is_file()) / 1e6:.1f} MB "
+              f"store {mb(store):.1f} MB "
               f"(source {source.stat().st_size / 1e6:.1f} MB)", file=log)
         here = list(sides)
         if args.compare_codec:
             other = OUT / f"{source.stem}.{args.compare_codec.replace(':', '')}.zarr"
             ing_other = ingest(source, other, args.compare_codec)
-            print(f"  also {args.compare_codec}: store {sum(f.stat().st_size for f in other.rglob('*') if f.is_file()) / 1e6:.1f} MB, "
+            print(f"  also {args.compare_codec}: store {mb(other):.1f} MB, "
                   f"ingest {ing_other['steps'] / ing_other['seconds']:,.0f} steps/s (default: "
                   f"{ing['steps'] / ing['seconds']:,.0f})", file=log)
             here.insert(1, {"label": f"ldp-data {args.compare_codec}", "kind": "ldp", "tree": ROOT, "store": str(other)})

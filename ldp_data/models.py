@@ -25,10 +25,10 @@ READABLE_VERSIONS = (1, 2)
 DEFAULT_IMAGE_CODEC = "zstd-dict:3"
 DEFAULT_FRAMES_PER_CHUNK = 1
 """Image layout of new stores: one frame per inner chunk, zstd-3 with a dictionary per camera
-trained on its first episode (``store/zstd_dict.py``). Measured on real 84x84 robosuite renders
+made of frames of its first episode (``store/zstd_dict.py``). Measured on real 84x84 robosuite renders
 (``bench/bench_layout.py``, docs/store-format.md#choosing-an-image-layout) it is the only layout
 both near the PNG-per-frame size goal and fast at random frames: 0.62-0.66x PNG (plain one-frame
-zstd-3: 1.14-1.16x) at ~1.15x the decode time of a frame. Its codec is not a zarr core codec:
+zstd-3: 1.14-1.16x), random frames as fast or faster. Its codec is not a zarr core codec:
 zarr-python reads it once ldp-data is installed (``zarr.codecs`` entry point); ``zstd:3`` is the
 layout any zarr v3 reader opens (e.g. tensorstore)."""
 

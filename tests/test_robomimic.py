@@ -227,8 +227,8 @@ def test_gzip_chunks_inflated_on_threads_read_as_h5py_reads_them(tmp_path: Path,
              "lzf": dict(chunks=(1, 6, 5, 3), compression="lzf"),
              "plain": {}}
     seen = []
-    real = robomimic._inflate_pool
-    monkeypatch.setattr(robomimic, "_inflate_pool", lambda: (seen.append(1), real())[1])
+    real = robomimic.decode_pool
+    monkeypatch.setattr(robomimic, "decode_pool", lambda: (seen.append(1), real())[1])
     with h5py.File(tmp_path / "f.hdf5", "w") as f:
         for name, kw in cases.items():
             f.create_dataset(name, data=frames, **kw)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import re
+import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,7 @@ from ldp_data.sources.base import (
     resize_images,
     stored_fraction_problem,
 )
+from ldp_data.store._read import decode_pool
 
 Optimality = Literal["optimal", "suboptimal", "unknown", "from-success"]
 QUALITY_KEYS = ("better", "okay", "worse")
@@ -449,21 +451,6 @@ def _ldp_export_attrs(attrs: Any) -> dict[str, Any]:
 
 # -- reading gzip-chunked image datasets on both cores ----------------------------------------------
 _INFLATE_MIN_BYTES = 1 << 20  # smaller datasets: h5py's own read is as fast
-_INFLATE_POOL: tuple[int, Any] | None = None
-
-
-def _inflate_pool() -> Any:
-    """Threads for inflating chunks (zlib releases the GIL; a new pool after a fork)."""
-    global _INFLATE_POOL
-    import os
-    from concurrent.futures import ThreadPoolExecutor
-
-    if _INFLATE_POOL is None or _INFLATE_POOL[0] != os.getpid():
-        _INFLATE_POOL = (os.getpid(), ThreadPoolExecutor(max_workers=max(2, min(4, os.cpu_count() or 1)),
-                                                         thread_name_prefix="ldp-inflate"))
-    return _INFLATE_POOL[1]
-
-
 def read_dataset(ds: h5py.Dataset) -> np.ndarray:
     """``ds[()]``, for a large gzip-only dataset chunked along its first axis read as raw chunks
     (``read_direct_chunk``) and inflated with zlib on a few threads: h5py inflates while holding
@@ -471,8 +458,6 @@ def read_dataset(ds: h5py.Dataset) -> np.ndarray:
     image files and rollouts are gzip-chunked frame by frame). Anything else — other filters,
     chunks split along other axes, missing chunks — is read by h5py as usual; the values are the
     same either way."""
-    import zlib
-
     chunks = ds.chunks
     if (chunks is None or ds.nbytes < _INFLATE_MIN_BYTES or set(ds._filters) != {"gzip"} or ds.ndim < 1
             or tuple(chunks[1:]) != tuple(ds.shape[1:]) or ds.dtype.kind not in "biuf" or ds.dtype.byteorder == ">"):
@@ -499,8 +484,7 @@ def read_dataset(ds: h5py.Dataset) -> np.ndarray:
         view[k * per_chunk : (k + 1) * per_chunk] = out
 
     try:
-        list(_inflate_pool().map(inflate, range(len(raw))))
+        list(decode_pool().map(inflate, range(len(raw))))
     except (zlib.error, ValueError):
         return ds[()]  # not what the filter pipeline says: let h5py read (and report) it
-    arr = np.frombuffer(buf, dtype=ds.dtype.newbyteorder("<")).reshape(-1, *ds.shape[1:])
-    return arr[:n].astype(ds.dtype, copy=False)
+    return np.frombuffer(buf, dtype=ds.dtype).reshape(-1, *ds.shape[1:])[:n]

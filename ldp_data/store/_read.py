@@ -61,8 +61,9 @@ _POOL: tuple[int, ThreadPoolExecutor] | None = None
 _LOCAL = threading.local()
 
 
-def _pool() -> ThreadPoolExecutor:
-    """The process's decode pool (a new one after a fork: a parent's threads do not exist there)."""
+def decode_pool() -> ThreadPoolExecutor:
+    """The process's pool for GIL-free decoding — the store's chunk reads, a source's inflating —
+    (a new one after a fork: a parent's threads do not exist there)."""
     global _POOL
     if _POOL is None or _POOL[0] != os.getpid():
         _POOL = (os.getpid(), ThreadPoolExecutor(max_workers=read_threads(), thread_name_prefix="ldp-read"))
@@ -324,7 +325,7 @@ def _decode(tasks: list[_Task]) -> None:
         shares[-1].append(t)
         done += t.nbytes + _CHUNK_COST
     groups = [_coalesce(g) for g in shares if g]
-    futures = [_pool().submit(_run_all, g) for g in groups[1:]]
+    futures = [decode_pool().submit(_run_all, g) for g in groups[1:]]
     _run_all(groups[0])  # the calling thread takes a share too
     for f in futures:
         f.result()

@@ -92,8 +92,7 @@ def make_codec(spec: str, sample: np.ndarray | None = None) -> Any:
     if name == "zstd-dict":
         from ldp_data.store.zstd_dict import ZstdDictCodec, sample_dictionary
 
-        return ZstdDictCodec(level=level, dictionary=sample_dictionary(sample if sample is not None else np.zeros(0)),
-                             dict_type="raw")
+        return ZstdDictCodec(level=level, dictionary=sample_dictionary(sample), dict_type="raw")
     if name.startswith("blosc-"):
         return BloscCodec(cname=name[6:], clevel=level, shuffle="noshuffle")
     raise StoreError(f"unknown codec '{spec}' (use zstd:N, zstd-dict:N, none, blosc-lz4:N or blosc-zstd:N)")

@@ -123,13 +123,13 @@ class ZstdDictCodec(BytesBytesCodec):
         raise NotImplementedError
 
 
-def sample_dictionary(frames: np.ndarray) -> bytes:
+def sample_dictionary(frames: np.ndarray | None) -> bytes:
     """A raw-content dictionary for a stream from its first episode's frames ``(T, ...)``: the
     bytes of up to :data:`DICT_FRAMES` evenly spaced frames, about :data:`DICT_BYTES` in all and
-    at least one whole frame."""
-    frames = np.asarray(frames)
-    if len(frames) == 0:
+    at least one whole frame (8 zero bytes without frames)."""
+    if frames is None or len(frames) == 0:
         return bytes(8)
+    frames = np.asarray(frames)
     per = max(frames[0].nbytes, 1)
     k = max(1, min(len(frames), DICT_FRAMES, DICT_BYTES // per))
     picks = np.linspace(0, len(frames) - 1, k).round().astype(int)
