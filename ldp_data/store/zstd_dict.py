@@ -6,8 +6,8 @@ background) is in every other frame of the same camera, but a one-frame zstd chu
 to them. A zstd *dictionary* trained on a sample of the stream's frames gives every chunk that
 shared context, so one-frame chunks compress like multi-frame ones (on real 84x84 robosuite
 renders: 0.62-0.66x the PNG-per-frame size, against 1.14-1.16x for plain one-frame zstd chunks and
-0.73x for 4-frame chunks) while a random frame still costs one small decompression (~1.15x the
-time of a plain one).
+0.73x for 4-frame chunks) while a random frame still costs one small decompression (measured: as
+fast as a plain one).
 
 The dictionary is made when the stream is created, from the first episode that has it: the raw
 bytes of up to :data:`DICT_FRAMES` evenly spaced frames of it, about :data:`DICT_BYTES` in all (a
