@@ -70,7 +70,8 @@ def _same(a: np.ndarray, b: np.ndarray) -> None:
     np.testing.assert_array_equal(a, b)  # NaN == NaN here, bit-exact otherwise
 
 
-@pytest.mark.parametrize(("fpc", "shard", "codec"), [(1, 4, "zstd:3"), (3, 6, "zstd:1"), (1, 256, "none")])
+@pytest.mark.parametrize(("fpc", "shard", "codec"),
+                         [(1, 4, "zstd:3"), (1, 8, "zstd-dict:3"), (3, 6, "zstd:1"), (1, 256, "none")])
 def test_batches_windows_and_frames_equal_plain_zarr(tmp_path: Path, fpc: int, shard: int, codec: str,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(_read, "_WAVE_FILES", 2)  # several waves of files in one batch
@@ -111,6 +112,61 @@ def test_batches_windows_and_frames_equal_plain_zarr(tmp_path: Path, fpc: int, s
             one = st.read_steps(rec.id, lo, hi, ["obs/wrist_image"])  # one long read split over threads
             _same(one["obs/wrist_image"], plain["obs/wrist_image"][steps])
     _same(st.episode_ends, zarr.open_group(str(path), mode="r")["meta/episode_ends"][:])
+
+
+def _rewrite_shard(path: Path, order: list[int], empty: set[int]) -> None:
+    """Store a shard's inner chunks in ``order`` (zarr allows any order) and mark ``empty`` ones
+    as never written (they read as the fill value), index and checksum rewritten to match."""
+    import google_crc32c
+
+    blob = path.read_bytes()
+    k = len(order)
+    index = np.frombuffer(blob[-(16 * k + 4):-4], dtype="<u8").reshape(k, 2)
+    pieces, new = [], np.full((k, 2), np.iinfo(np.uint64).max, dtype="<u8")
+    at = 0
+    for c in order:
+        if c in empty or index[c, 0] == np.iinfo(np.uint64).max:
+            continue
+        piece = blob[int(index[c, 0]):int(index[c, 0] + index[c, 1])]
+        new[c] = (at, len(piece))
+        pieces.append(piece)
+        at += len(piece)
+    idx = new.tobytes()
+    path.write_bytes(b"".join(pieces) + idx + np.uint32(google_crc32c.value(idx)).tobytes())
+
+
+@pytest.mark.parametrize("codec", ["zstd-dict:3", "zstd:3"])
+def test_windows_read_shards_in_any_order_and_with_empty_chunks(tmp_path: Path, codec: str,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """A window's frames are fetched with one read per shard file when its chunks lie back to
+    back in order (what the store writes); shards written otherwise — chunks in another order,
+    a chunk never written — read the same as zarr-python reads them."""
+    path = _build(tmp_path / "s.zarr", fpc=1, shard=8, codec=codec)
+    files = sorted((path / "data" / "obs" / "wrist_image" / "c").rglob("*"))
+    shards = [f for f in files if f.is_file()]
+    assert len(shards) >= 3
+    _rewrite_shard(shards[0], [7, 6, 5, 4, 3, 2, 1, 0], set())
+    _rewrite_shard(shards[1], list(range(8)), {3})
+    plain = _plain(path)
+    st = Store.open(path)
+    n = st.n_steps
+    seen = {"spans": 0, "general": 0}
+    plan_spans = _read._plan_spans
+
+    def counted(*a: object) -> object:
+        got = plan_spans(*a)  # type: ignore[arg-type]
+        seen["spans" if got is not None else "general"] += 1
+        return got
+
+    monkeypatch.setattr(_read, "_plan_spans", counted)
+    for rec in st.episodes():  # 7-step episodes over 8-frame shards: windows inside and across files
+        for lo, hi in ((0, rec.length), (1, rec.length - 1), (0, 2), (rec.length - 3, rec.length)):
+            got = st.read_steps(rec.id, lo, hi, ["obs/wrist_image", "obs/agentview_image"])
+            for name in ("obs/wrist_image", "obs/agentview_image"):
+                _same(got[name], plain[name][rec.start + lo : rec.start + hi])
+    assert seen["spans"] and seen["general"]  # both ways of planning were taken
+    assert not plain["obs/wrist_image"][11].any()  # the emptied chunk: fill value
+    _same(st.read_batch(np.arange(n), ["obs/wrist_image"])["obs/wrist_image"], plain["obs/wrist_image"])
 
 
 def test_read_errors_are_one_line(built: Path) -> None:

@@ -121,6 +121,22 @@ class _Layout:
         raw = self._dctx.decompress(data, max_output_size=self.chunk_nbytes) if self._dctx is not None else data
         return np.frombuffer(raw, dtype=self.dtype).reshape((self.rows_per_chunk, *self.row_shape))
 
+    def decode_many(self, pieces: list[memoryview]) -> list[np.ndarray]:
+        """``decode`` of each compressed chunk, in one call into zstd (outside the GIL): a
+        window's or a batch's chunks of one file cost one call instead of one each."""
+        if self._dctx is None:
+            return [self.decode(p) for p in pieces]
+        sizes = np.full(len(pieces), self.chunk_nbytes, dtype=np.uint64)
+        res = self._dctx.multi_decompress_to_buffer(pieces, decompressed_sizes=sizes.tobytes(), threads=0)
+        shape = (self.rows_per_chunk, *self.row_shape)
+        out = []
+        for k in range(len(pieces)):
+            raw = memoryview(res[k])
+            if raw.nbytes != self.chunk_nbytes:
+                raise ValueError(f"{self.dir}: a chunk decodes to {raw.nbytes} bytes, not {self.chunk_nbytes}")
+            out.append(np.frombuffer(raw, dtype=self.dtype).reshape(shape))
+        return out
+
     def empty_chunk(self) -> np.ndarray:
         return np.full((self.rows_per_chunk, *self.row_shape), self.fill, dtype=self.dtype)
 

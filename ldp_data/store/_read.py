@@ -17,7 +17,10 @@ starts again when either changed. Rows below the committed count never change ot
 
 Decoding: zstd (and ``pread``) release the GIL, so the chunks one batch or window needs are split
 over ``LDP_DATA_READ_THREADS`` threads (default: the CPU count, between 2 and 4); a read of
-fewer than :data:`PARALLEL_MIN` chunks decodes them in the calling thread.
+fewer than :data:`PARALLEL_MIN` chunks decodes them in the calling thread. A window of a
+one-frame-per-chunk array (the default image layout) is planned per shard file, not per chunk:
+its frames lie back to back in the file, so each thread's share of them is one ``pread`` and one
+zstd call (``multi_decompress_to_buffer``); shards laid out otherwise go the general way.
 """
 
 from __future__ import annotations
@@ -216,9 +219,15 @@ def _run_all(reads: list[_Read]) -> None:
             data = memoryview(os.pread(rd.fd, os.fstat(rd.fd).st_size, 0))
         else:
             data = memoryview(os.pread(rd.fd, rd.nbytes, rd.off))
+        lay = _layout_for(rd.tasks[0].lay)
+        if len(rd.tasks) > 1 and lay._dctx is not None:  # one call decodes the read's chunks
+            pieces = [data[t.off - rd.off : t.off - rd.off + t.nbytes] for t in rd.tasks]
+            for t, rows in zip(rd.tasks, lay.decode_many(pieces), strict=True):
+                t.out[t.out_pos] = rows[t.rows_in_chunk]
+            continue
         for t in rd.tasks:
             piece = data if rd.off < 0 else data[t.off - rd.off : t.off - rd.off + t.nbytes]
-            rows = _layout_for(t.lay).decode(piece)
+            rows = lay.decode(piece)
             t.out[t.out_pos] = rows[t.rows_in_chunk]
 
 
@@ -282,18 +291,103 @@ def _locate(p: _Pending) -> _Task | None:
     return _Task(lay, entry[0], off, nbytes, p.rows_in_chunk, p.out_pos, p.out)
 
 
+@dataclass
+class _Span:
+    """Consecutive one-row chunks of one shard file, back to back on disk: rows ``[pos, pos +
+    len(segs))`` of ``out`` (a window's frames of one camera, mostly)."""
+
+    lay: Any
+    fd: int
+    segs: np.ndarray  # (n, 2) uint64: each chunk's offset and size in the file
+    out: np.ndarray
+    pos: int
+
+    def cost(self, a: int, b: int) -> int:
+        return int(self.segs[a:b, 1].sum()) + (b - a) * _CHUNK_COST
+
+
+def _plan_spans(reader: DirectReader, lo: int, hi: int, out: np.ndarray) -> list[_Span] | None:
+    """Rows ``[lo, hi)`` of a one-frame-per-chunk sharded array as spans (one per shard file),
+    or None where the general path must plan them (other layouts, missing or empty chunks, chunks
+    not stored back to back)."""
+    lay = reader.lay
+    if (lay.rows_per_chunk != 1 or not lay.sharded or lay._dctx is None
+            or (hi - 1) // lay.chunks_per_file - lo // lay.chunks_per_file >= _WAVE_FILES):
+        return None  # (that many files: the general path opens them in waves)
+    spans = []
+    c = lo
+    while c < hi:
+        k, first = divmod(c, lay.chunks_per_file)
+        stop = min(hi, (k + 1) * lay.chunks_per_file)
+        entry = reader._file(k)
+        if entry is None or entry[1] is None:
+            return None
+        segs = entry[1][first : first + stop - c]
+        off, size = segs[:, 0], segs[:, 1]
+        if (off == EMPTY).any() or (off[1:] != off[:-1] + size[:-1]).any() or int(size.sum()) > _MAX_READ:
+            return None
+        spans.append(_Span(lay, entry[0], segs, out, c - lo))
+        c = stop
+    return spans
+
+
+def _run_spans(parts: list[tuple[_Span, int, int]]) -> None:
+    """Chunks ``[a, b)`` of each span: one read and one zstd call each."""
+    for sp, a, b in parts:
+        segs = sp.segs[a:b]
+        base = int(segs[0, 0])
+        data = memoryview(os.pread(sp.fd, int(segs[-1, 0] + segs[-1, 1]) - base, base))
+        lay = _layout_for(sp.lay)
+        pieces = [data[o - base : o - base + n] for o, n in segs.tolist()]
+        for k, rows in enumerate(lay.decode_many(pieces)):
+            sp.out[sp.pos + a + k] = rows[0]
+
+
+def _decode_spans(spans: list[_Span]) -> None:
+    """The spans' chunks, split over the decode pool by cost like :func:`_decode`."""
+    n_chunks = sum(len(sp.segs) for sp in spans)
+    n = min(read_threads(), n_chunks)
+    if n_chunks < 2 * PARALLEL_MIN or n < 2:
+        _run_spans([(sp, 0, len(sp.segs)) for sp in spans])
+        return
+    total = sum(sp.cost(0, len(sp.segs)) for sp in spans)
+    shares: list[list[tuple[_Span, int, int]]] = [[]]
+    done = 0
+    for sp in spans:
+        a = 0
+        costs = sp.segs[:, 1].astype(np.int64) + _CHUNK_COST
+        for j, cj in enumerate(costs.tolist()):
+            if done >= total * len(shares) / n and len(shares) < n:
+                if j > a:
+                    shares[-1].append((sp, a, j))
+                    a = j
+                shares.append([])
+            done += cj
+        shares[-1].append((sp, a, len(sp.segs)))
+    shares = [s for s in shares if s]
+    futures = [decode_pool().submit(_run_spans, s) for s in shares[1:]]
+    _run_spans(shares[0])  # the calling thread takes a share too
+    for f in futures:
+        f.result()
+
+
 def gather(jobs: Sequence[tuple[DirectReader, np.ndarray | slice]]) -> list[np.ndarray]:
     """Rows ``idx`` (global steps in any order, repeats allowed, or a ``slice(lo, hi)``) of each
     ``(reader, idx)``: every chunk decoded once, the chunks of all jobs together split over the
     decode pool."""
     outs: list[np.ndarray] = []
     plans: list[list[list[_Pending]]] = []
+    spans: list[_Span] = []
     for reader, idx in jobs:
         lay = reader.lay
         if isinstance(idx, slice):
             out = np.empty((idx.stop - idx.start, *lay.row_shape), dtype=lay.dtype)
             if idx.stop > idx.start:
-                plans.append(_plan_range(reader, idx.start, idx.stop, out))
+                fast = _plan_spans(reader, idx.start, idx.stop, out)
+                if fast is not None:
+                    spans.extend(fast)
+                else:
+                    plans.append(_plan_range(reader, idx.start, idx.stop, out))
             outs.append(out)
             continue
         out = np.empty((len(idx), *lay.row_shape), dtype=lay.dtype)
@@ -303,6 +397,8 @@ def gather(jobs: Sequence[tuple[DirectReader, np.ndarray | slice]]) -> list[np.n
     for d in range(max((len(p) for p in plans), default=0)):
         tasks = [t for p in plans if d < len(p) for pend in p[d] if (t := _locate(pend)) is not None]
         _decode(tasks)
+    if spans:
+        _decode_spans(spans)
     return outs
 
 
