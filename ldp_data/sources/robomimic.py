@@ -30,7 +30,7 @@ from ldp_data.sources.base import (
     resize_images,
     stored_fraction_problem,
 )
-from ldp_data.store._read import decode_pool
+from ldp_data.store._read import decode_pool, read_threads
 
 Optimality = Literal["optimal", "suboptimal", "unknown", "from-success"]
 QUALITY_KEYS = ("better", "okay", "worse")
@@ -103,6 +103,7 @@ class RobomimicSource(EpisodeSource):
     def __init__(self, path: str | Path, options: RobomimicOptions | None = None) -> None:
         self.path = str(path)
         self.opts = options or RobomimicOptions()
+        self._keys: dict[str, list[str]] = {}  # demo -> its observation keys (validate and read ask)
         self._f = open_hdf5(self.path, "a robomimic HDF5")
         try:
             if "data" not in self._f or not isinstance(self._f["data"], h5py.Group):
@@ -162,6 +163,12 @@ class RobomimicSource(EpisodeSource):
         return self._env_args
 
     def _obs_keys_for(self, demo: str, g: h5py.Group) -> list[str]:
+        keys = self._keys.get(demo)
+        if keys is None:
+            keys = self._keys[demo] = self._find_obs_keys(demo, g)
+        return list(keys)
+
+    def _find_obs_keys(self, demo: str, g: h5py.Group) -> list[str]:
         if "obs" not in g:
             if self.opts.obs_keys:
                 raise SourceFieldError(self.path, demo, "obs", "missing (this file has no observations; "
@@ -477,14 +484,25 @@ def read_dataset(ds: h5py.Dataset) -> np.ndarray:
     buf = bytearray(len(raw) * per_chunk)
     view = memoryview(buf)
 
-    def inflate(k: int) -> None:
-        out = zlib.decompress(raw[k][1])
-        if len(out) != per_chunk:
-            raise ValueError(f"chunk inflates to {len(out)} bytes, not {per_chunk}")
-        view[k * per_chunk : (k + 1) * per_chunk] = out
+    def inflate(lo: int, hi: int) -> None:
+        for k in range(lo, hi):
+            out = zlib.decompress(raw[k][1])
+            if len(out) != per_chunk:
+                raise ValueError(f"chunk inflates to {len(out)} bytes, not {per_chunk}")
+            view[k * per_chunk : (k + 1) * per_chunk] = out
 
+    # one share of consecutive chunks per thread, the calling thread taking the first (a task
+    # per chunk would cost more in hand-offs than a frame takes to inflate)
+    threads = max(1, min(read_threads(), len(raw)))
+    cuts = [len(raw) * i // threads for i in range(threads + 1)]
     try:
-        list(decode_pool().map(inflate, range(len(raw))))
+        futures = [decode_pool().submit(inflate, cuts[i], cuts[i + 1]) for i in range(1, threads)]
+        try:
+            inflate(cuts[0], cuts[1])
+        finally:
+            errors = [f.exception() for f in futures]
+        if any(errors):
+            raise next(e for e in errors if e is not None)
     except (zlib.error, ValueError):
         return ds[()]  # not what the filter pipeline says: let h5py read (and report) it
     return np.frombuffer(buf, dtype=ds.dtype).reshape(-1, *ds.shape[1:])[:n]

@@ -601,9 +601,11 @@ class Store:
         elif big:
             big[0][0].append(big[0][1], n)
         writes.extend(self.table.big_writes(i, row))
-        info = self.info.model_copy(deep=True)
-        info.streams.update(new_specs)
-        info.pending_rows.append(Table.encode_row(row))
+        # a new commit record: its streams and pending rows are new containers; the specs and
+        # rows inside are shared with the last record, which nothing edits in place (an append
+        # per episode: a deep copy of the growing record cost more than the rest of the commit)
+        info = self.info.model_copy(update={"streams": {**self.info.streams, **new_specs},
+                                            "pending_rows": [*self.info.pending_rows, Table.encode_row(row)]})
         self.table.apply_row(i, row)
         table_rows = info.commit.table_rows
         if len(info.pending_rows) >= FLUSH_EVERY:
