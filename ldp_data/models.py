@@ -48,7 +48,8 @@ class StreamSpec(BaseModel):
     resize: str | None = Field(default=None, description="resize filter applied on ingest, if any")
     codec: str = Field(description="compression codec, e.g. 'zstd-dict:3' (images' default: zstd with a dictionary "
                                    "in the array's metadata, the codec ldp_data.zstd_dict), 'zstd:3', 'none', "
-                                   "'blosc-lz4:5'")
+                                   "'blosc-lz4:5'; an image stream created under 'zstd-dict:N' whose first "
+                                   "episode the dictionary shrinks by less than 10 % is 'zstd:N'")
     frames_per_chunk: int = Field(default=1, description="steps per inner chunk")
     steps_per_shard: int | None = Field(default=None, description="steps per shard file (images)")
     derived_from: dict[str, Any] | None = Field(
@@ -86,7 +87,8 @@ class StoreInfo(BaseModel):
         default_factory=list,
         description="episode-table rows table_rows..n_episodes-1 (small columns), not yet in the column arrays",
     )
-    image_codec: str = DEFAULT_IMAGE_CODEC
+    image_codec: str = Field(default=DEFAULT_IMAGE_CODEC,
+                             description="the codec asked for new image streams; each stream's own is its spec's codec")
     frames_per_chunk: int = DEFAULT_FRAMES_PER_CHUNK
     steps_per_shard: int = 256
 

@@ -222,3 +222,50 @@ def test_dictionary_codec_reads_arrays_written_with_a_trained_dictionary(tmp_pat
     assert ZstdDictCodec(level=3, dictionary=raw, dict_type="raw").to_dict()["configuration"]["dict_type"] == "raw"
     with pytest.raises(ValueError, match="dict_type"):
         ZstdDictCodec(level=3, dictionary=raw, dict_type="trained")
+
+
+def test_dictionary_kept_only_where_it_pays(tmp_path: Path) -> None:
+    """Under ``zstd-dict:3`` each camera keeps its dictionary only if it shrinks the first
+    episode's frames (those not in the dictionary) by at least ``MIN_GAIN``: a fixed scene keeps
+    it, frames that share nothing (noise) are stored with zarr's core zstd, which the stream's
+    spec records; both read back bit-exact through ldp-data and plain zarr, and later episodes
+    keep the layout the first one chose."""
+    import json
+
+    from ldp_data.store.zstd_dict import MIN_GAIN, dictionary_pays
+
+    rng = np.random.default_rng(5)
+    scene = rng.integers(0, 256, (24, 24, 3), dtype=np.uint8)
+
+    def episode(n: int, seed: int) -> Episode:
+        r = np.random.default_rng(seed)
+        fr = np.repeat(scene[None], n, axis=0)
+        for t in range(n):
+            fr[t, t % 18 : t % 18 + 5, 3:9] = 255 - fr[t, t % 18 : t % 18 + 5, 3:9]
+        noise = r.integers(0, 256, (n, 24, 24, 3), dtype=np.uint8)
+        return Episode(streams={IMG: fr, "obs/wrist_image": noise,
+                                "action": r.uniform(-1, 1, (n, 2)).astype(np.float32)},
+                       source_kind="t", source_uri="m", source_key=f"e{seed}")
+
+    eps = [episode(30, 0), episode(12, 1)]
+    p = tmp_path / "s.zarr"
+    with Store.create(p) as st, st.operation("t"):
+        st.append_episode(eps[0])
+    with Store.open(p, mode="a") as st, st.operation("t"):
+        st.append_episode(eps[1])
+    st = Store.open(p)
+    assert st.info.image_codec == "zstd-dict:3"
+    assert st.stream_specs[IMG].codec == "zstd-dict:3"
+    assert st.stream_specs["obs/wrist_image"].codec == "zstd:3"
+    for name, codec in ((IMG, "ldp_data.zstd_dict"), ("obs/wrist_image", "zstd")):
+        meta = json.loads((p / "data" / name / "zarr.json").read_text())
+        assert meta["codecs"][0]["configuration"]["codecs"][1]["name"] == codec
+        want = _frames(eps, name)
+        np.testing.assert_array_equal(st.read_steps(0, 0, 30, [name])[name], want[:30])
+        np.testing.assert_array_equal(st.read_batch(np.arange(len(want))[::-1], [name])[name], want[::-1])
+        import zarr
+
+        np.testing.assert_array_equal(zarr.open_array(str(p / "data" / name), mode="r")[:], want)
+    assert dictionary_pays(eps[0].streams[IMG], 3) and not dictionary_pays(eps[0].streams["obs/wrist_image"], 3)
+    assert dictionary_pays(None, 3) and dictionary_pays(eps[0].streams["obs/wrist_image"][:8], 3)  # nothing to try
+    assert 0 < MIN_GAIN < 1

@@ -98,6 +98,19 @@ def make_codec(spec: str, sample: np.ndarray | None = None) -> Any:
     raise StoreError(f"unknown codec '{spec}' (use zstd:N, zstd-dict:N, none, blosc-lz4:N or blosc-zstd:N)")
 
 
+def _image_codec_for(codec: str, first: np.ndarray) -> str:
+    """A new image stream's codec: the store's, except that ``zstd-dict:N`` falls back to plain
+    ``zstd:N`` for a stream whose first episode the dictionary does not shrink by at least
+    ``zstd_dict.MIN_GAIN`` (it would cost encode and decode time for little size)."""
+    name, _, level = codec.partition(":")
+    if name != "zstd-dict":
+        return codec
+    from ldp_data.store.zstd_dict import dictionary_pays
+
+    lvl = int(level) if level else 3
+    return codec if dictionary_pays(first, lvl) else f"zstd:{lvl}"
+
+
 def lowdim_chunk_rows(spec: StreamSpec) -> int:
     """Rows per chunk for a non-image stream: about 64 KB raw, between 256 and 4096 rows, so
     the read-modify-write of the last chunk on every append stays small."""
@@ -674,7 +687,7 @@ class Store:
                     names=info.names if info else None, units=info.units if info else None,
                     rate_hz=info.rate_hz if info else None, source=info.source if info else None,
                     resize=info.resize if info else None,
-                    codec=self.info.image_codec if kind == "image" else "zstd:3",
+                    codec=_image_codec_for(self.info.image_codec, arr) if kind == "image" else "zstd:3",
                     frames_per_chunk=self.info.frames_per_chunk if kind == "image" else 0,
                     steps_per_shard=self.info.steps_per_shard if kind == "image" else None,
                 )

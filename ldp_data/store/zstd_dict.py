@@ -47,6 +47,8 @@ if TYPE_CHECKING:
 NAME = "ldp_data.zstd_dict"
 DICT_BYTES = 112_640  # about this many bytes of frames (zstd's default dictionary size, 110 KiB) ...
 DICT_FRAMES = 8  # ... in at most this many frames, and at least one whole frame
+MIN_GAIN = 0.10  # a stream keeps its dictionary only if it makes chunks at least this much smaller
+TRIAL_FRAMES = 32  # first-episode frames (not in the dictionary) that decide it
 _DICT_TYPES = {"auto": zstandard.DICT_TYPE_AUTO, "raw": zstandard.DICT_TYPE_RAWCONTENT}
 _LOCAL = threading.local()  # per thread: (kind, codec key) -> zstd context
 
@@ -123,6 +125,14 @@ class ZstdDictCodec(BytesBytesCodec):
         raise NotImplementedError
 
 
+def _picks(frames: np.ndarray) -> np.ndarray:
+    """Which frames go into the dictionary: up to :data:`DICT_FRAMES` evenly spaced, about
+    :data:`DICT_BYTES` in all, at least one."""
+    per = max(frames[0].nbytes, 1)
+    k = max(1, min(len(frames), DICT_FRAMES, DICT_BYTES // per))
+    return np.unique(np.linspace(0, len(frames) - 1, k).round().astype(int))
+
+
 def sample_dictionary(frames: np.ndarray | None) -> bytes:
     """A raw-content dictionary for a stream from its first episode's frames ``(T, ...)``: the
     bytes of up to :data:`DICT_FRAMES` evenly spaced frames, about :data:`DICT_BYTES` in all and
@@ -130,11 +140,29 @@ def sample_dictionary(frames: np.ndarray | None) -> bytes:
     if frames is None or len(frames) == 0:
         return bytes(8)
     frames = np.asarray(frames)
-    per = max(frames[0].nbytes, 1)
-    k = max(1, min(len(frames), DICT_FRAMES, DICT_BYTES // per))
-    picks = np.linspace(0, len(frames) - 1, k).round().astype(int)
-    raw = b"".join(np.ascontiguousarray(frames[i]).tobytes() for i in picks)
+    raw = b"".join(np.ascontiguousarray(frames[i]).tobytes() for i in _picks(frames))
     return raw if len(raw) >= 8 else raw + bytes(8 - len(raw))  # zstd wants a few bytes at least
+
+
+def dictionary_pays(frames: np.ndarray | None, level: int) -> bool:
+    """Whether a stream should keep its dictionary: True when, on up to :data:`TRIAL_FRAMES` of
+    its first episode's frames that are not in the dictionary, one-frame chunks with it come out
+    at least :data:`MIN_GAIN` smaller than plain zstd at the same level (or there are no such
+    frames to try). Where it buys less — a camera whose frames share little, like a wrist camera
+    moving with the gripper — plain zstd is the better layout: measured on real renders the
+    dictionary cost that camera 1.16x the decode and 1.36x the encode time for 4 % less size."""
+    if frames is None or len(frames) == 0:
+        return True
+    frames = np.asarray(frames)
+    rest = np.setdiff1d(np.arange(len(frames)), _picks(frames))
+    if len(rest) == 0:
+        return True
+    rest = rest[np.linspace(0, len(rest) - 1, min(len(rest), TRIAL_FRAMES)).round().astype(int)]
+    with_dict = ZstdDictCodec(level=level, dictionary=sample_dictionary(frames), dict_type="raw").compressor()
+    plain = zstandard.ZstdCompressor(level=level)
+    a = sum(len(with_dict.compress(np.ascontiguousarray(frames[i]).data)) for i in rest)
+    b = sum(len(plain.compress(np.ascontiguousarray(frames[i]).data)) for i in rest)
+    return a <= (1 - MIN_GAIN) * b
 
 
 register_codec(NAME, ZstdDictCodec)
