@@ -75,6 +75,7 @@ def _same(a: np.ndarray, b: np.ndarray) -> None:
 def test_batches_windows_and_frames_equal_plain_zarr(tmp_path: Path, fpc: int, shard: int, codec: str,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(_read, "_WAVE_FILES", 2)  # several waves of files in one batch
+    monkeypatch.setattr(_read, "SPAN_PARALLEL_BYTES", 0)  # these small frames' windows split over threads too
     path = _build(tmp_path / "s.zarr", fpc=fpc, shard=shard, codec=codec)
     plain = _plain(path)
     st = Store.open(path)
@@ -159,6 +160,7 @@ def test_windows_read_shards_in_any_order_and_with_empty_chunks(tmp_path: Path, 
         return got
 
     monkeypatch.setattr(_read, "_plan_spans", counted)
+    monkeypatch.setattr(_read, "SPAN_PARALLEL_BYTES", 0)
     for rec in st.episodes():  # 7-step episodes over 8-frame shards: windows inside and across files
         for lo, hi in ((0, rec.length), (1, rec.length - 1), (0, 2), (rec.length - 3, rec.length)):
             got = st.read_steps(rec.id, lo, hi, ["obs/wrist_image", "obs/agentview_image"])

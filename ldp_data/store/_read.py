@@ -17,7 +17,8 @@ starts again when either changed. Rows below the committed count never change ot
 
 Decoding: zstd (and ``pread``) release the GIL, so the chunks one batch or window needs are split
 over ``LDP_DATA_READ_THREADS`` threads (default: the CPU count, between 2 and 4); a read of
-fewer than :data:`PARALLEL_MIN` chunks decodes them in the calling thread. A window of a
+fewer than :data:`PARALLEL_MIN` chunks (a window: fewer than :data:`SPAN_PARALLEL_BYTES`
+compressed bytes) decodes them in the calling thread. A window of a
 one-frame-per-chunk array (the default image layout) is planned per shard file, not per chunk:
 its frames lie back to back in the file, so each thread's share of them is one ``pread`` and one
 zstd call (``multi_decompress_to_buffer``); shards laid out otherwise go the general way.
@@ -46,6 +47,8 @@ PARALLEL_MIN = 4  # chunks: below this a read decodes in the calling thread (poo
 _MAX_READ = 8 << 20  # bytes: the longest single read of adjacent chunks
 _WAVE_FILES = 128  # distinct files of one reader opened per wave (its descriptor LRU holds 256)
 _CHUNK_COST = 1024  # bytes: what one more chunk costs to decode, beside its compressed size
+SPAN_PARALLEL_BYTES = 48 << 10  # a window decoding less than this (compressed) stays in the calling
+# thread: on 84x84 renders one camera's 9-frame window (~22 KB) decoded faster alone than split
 
 
 def lowdim_budget() -> int:
@@ -347,7 +350,7 @@ def _decode_spans(spans: list[_Span]) -> None:
     """The spans' chunks, split over the decode pool by cost like :func:`_decode`."""
     n_chunks = sum(len(sp.segs) for sp in spans)
     n = min(read_threads(), n_chunks)
-    if n_chunks < 2 * PARALLEL_MIN or n < 2:
+    if n_chunks < 2 * PARALLEL_MIN or n < 2 or sum(int(sp.segs[:, 1].sum()) for sp in spans) < SPAN_PARALLEL_BYTES:
         _run_spans([(sp, 0, len(sp.segs)) for sp in spans])
         return
     total = sum(sp.cost(0, len(sp.segs)) for sp in spans)
