@@ -500,9 +500,9 @@ def read_dataset(ds: h5py.Dataset) -> np.ndarray:
         try:
             inflate(cuts[0], cuts[1])
         finally:
-            errors = [f.exception() for f in futures]
-        if any(errors):
-            raise next(e for e in errors if e is not None)
+            errors = [e for f in futures if (e := f.exception()) is not None]
+        if errors:
+            raise errors[0]
     except (zlib.error, ValueError):
         return ds[()]  # not what the filter pipeline says: let h5py read (and report) it
     return np.frombuffer(buf, dtype=ds.dtype).reshape(-1, *ds.shape[1:])[:n]

@@ -305,9 +305,6 @@ class _Span:
     out: np.ndarray
     pos: int
 
-    def cost(self, a: int, b: int) -> int:
-        return int(self.segs[a:b, 1].sum()) + (b - a) * _CHUNK_COST
-
 
 def _plan_spans(reader: DirectReader, lo: int, hi: int, out: np.ndarray) -> list[_Span] | None:
     """Rows ``[lo, hi)`` of a one-frame-per-chunk sharded array as spans (one per shard file),
@@ -350,16 +347,16 @@ def _decode_spans(spans: list[_Span]) -> None:
     """The spans' chunks, split over the decode pool by cost like :func:`_decode`."""
     n_chunks = sum(len(sp.segs) for sp in spans)
     n = min(read_threads(), n_chunks)
-    if n_chunks < 2 * PARALLEL_MIN or n < 2 or sum(int(sp.segs[:, 1].sum()) for sp in spans) < SPAN_PARALLEL_BYTES:
+    nbytes = sum(int(sp.segs[:, 1].sum()) for sp in spans)
+    if n_chunks < 2 * PARALLEL_MIN or n < 2 or nbytes < SPAN_PARALLEL_BYTES:
         _run_spans([(sp, 0, len(sp.segs)) for sp in spans])
         return
-    total = sum(sp.cost(0, len(sp.segs)) for sp in spans)
+    total = nbytes + n_chunks * _CHUNK_COST
     shares: list[list[tuple[_Span, int, int]]] = [[]]
     done = 0
     for sp in spans:
         a = 0
-        costs = sp.segs[:, 1].astype(np.int64) + _CHUNK_COST
-        for j, cj in enumerate(costs.tolist()):
+        for j, cj in enumerate((sp.segs[:, 1] + _CHUNK_COST).tolist()):
             if done >= total * len(shares) / n and len(shares) < n:
                 if j > a:
                     shares[-1].append((sp, a, j))
