@@ -34,9 +34,9 @@ def serial(files: list[Path], tmp_path_factory: pytest.TempPathFactory) -> tuple
     return _ingest(files, store, 0), _contents(store)
 
 
-def _ingest(files: list[Path], store: Path, workers: int, fpc: int = 4) -> dict:
+def _ingest(files: list[Path], store: Path, workers: int, fpc: int = 4, **create_kw: int) -> dict:
     factories = iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=RobomimicOptions()))
-    with Store.create(store, frames_per_chunk=fpc) as st:
+    with Store.create(store, frames_per_chunk=fpc, **create_kw) as st:
         return ingest_sources(st, factories, command="ingest robomimic", args={}, workers=workers).as_dict()
 
 
@@ -124,3 +124,112 @@ def test_aloha_workers_one_file_each(tmp_path: Path) -> None:
     proc = run_cli("ingest", "aloha", str(d), "--store", str(tmp_path / "w0.zarr"), "--image-size", "16", "--workers", "2")
     assert_one_line_error(proc, "episode_2.hdf5", "/observations/images/cam_high: row 3: cannot decode JPEG")
     assert _contents(tmp_path / "w0.zarr") == got[0]
+
+
+def _chunk_files(store: Path) -> dict[str, bytes]:
+    """Every image chunk / shard file of a store, by path inside it."""
+    return {str(p.relative_to(store)): p.read_bytes()
+            for p in sorted((store / "data").rglob("*")) if p.is_file() and "/c/" in str(p) and "image" in str(p)}
+
+
+@pytest.mark.parametrize("workers", [1, 3])
+def test_workers_hand_over_compressed_frames(files: list[Path], tmp_path: Path, workers: int,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """The default layout (one frame per chunk): worker processes compress the frames of streams
+    the store already has, and the writer places their chunks as they are (the reader thread of
+    ``workers=1`` leaves compressing to the writer). The chunk files are byte for byte those of a
+    serial ingest, and frames read back equal the source's: into a new store (where the first
+    episodes come raw, being read before the streams exist) and into one that has the streams
+    (where every episode comes compressed)."""
+    from ldp_data.store import _direct
+
+    placed: list[int] = []
+    place = _direct.DirectAppender._place
+
+    def counting(self: _direct.DirectAppender, chunks: tuple[bytes, ...]) -> None:
+        placed.append(len(chunks))
+        place(self, chunks)
+
+    monkeypatch.setattr(_direct.DirectAppender, "_place", counting)
+    for name, w in (("serial.zarr", 0), ("par.zarr", workers)):
+        _ingest(files[:1], tmp_path / name, w, fpc=1, steps_per_shard=16)  # shards fill mid-episode
+        first = len(placed)
+        _ingest_more(files[1:], tmp_path / name, w)
+        if w == 0:
+            assert placed == []
+    if workers == 3:  # b: 3 episodes of 8 steps and a final observation, both cameras
+        assert placed[first:] == [9] * 6
+    else:
+        assert placed == []
+    want = _chunk_files(tmp_path / "serial.zarr")
+    assert len(want) >= 8 and _chunk_files(tmp_path / "par.zarr") == want
+    assert _contents(tmp_path / "par.zarr") == _contents(tmp_path / "serial.zarr")
+    with Store.open(tmp_path / "par.zarr") as st, h5py.File(files[1]) as f:
+        assert st.n_episodes == 8
+        for rec in st.episodes()[5:]:
+            demo = rec.source_key.split("/")[1]
+            got = st.read_episode(rec.id, ["obs/robot0_eye_in_hand_image"])["obs/robot0_eye_in_hand_image"]
+            want_frames = np.concatenate([f["data"][demo]["obs"]["robot0_eye_in_hand_image"][()],
+                                          f["data"][demo]["next_obs"]["robot0_eye_in_hand_image"][-1:]])
+            assert np.array_equal(got, want_frames)
+
+
+def _ingest_more(files: list[Path], store: Path, workers: int) -> dict:
+    factories = iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=RobomimicOptions()))
+    with Store.open(store, "a") as st:
+        return ingest_sources(st, factories, command="ingest robomimic", args={}, workers=workers).as_dict()
+
+
+def test_encoded_rows_fall_back_to_raw_where_they_do_not_fit(tmp_path: Path) -> None:
+    """Chunks made with another encoding than the array's are decoded and compressed again, and
+    a stream of another dtype or row shape is not compressed by a worker at all."""
+    from ldp_data.episode import Episode
+    from ldp_data.store._direct import FrameEncoding
+    from ldp_data.store.store import prepare_episode
+
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (6, 8, 8, 3), dtype=np.uint8)
+
+    def ep(i: int, img: np.ndarray) -> Episode:
+        return Episode(streams={"obs/agentview_image": img, "action": np.zeros((len(img), 2), np.float32) + i},
+                       source_kind="test", source_uri="mem", source_key=f"ep{i}")
+
+    with Store.create(tmp_path / "s.zarr") as st:
+        st.append_episode(ep(0, frames))
+        enc = st.frame_encodings()["obs/agentview_image"]
+        other = FrameEncoding(enc.dtype, enc.row_shape, 9)  # plain zstd at another level
+        p = prepare_episode(ep(1, frames[::-1].copy()), {"obs/agentview_image": other})
+        assert "obs/agentview_image" in p.encoded and "obs/agentview_image" not in p.episode.streams
+        st.append_episode(p)
+        wrong = prepare_episode(ep(2, frames[:, :4]), {"obs/agentview_image": enc})
+        assert wrong.encoded == {}  # left raw: the writer refuses it with its own message
+        with pytest.raises(Exception, match="per-step shape"):
+            st.append_episode(wrong)
+        only = prepare_episode(Episode(streams={"obs/agentview_image": frames}, source_kind="test",
+                                       source_uri="mem", source_key="ep3"), {"obs/agentview_image": enc})
+        assert only.encoded == {}  # nothing else would carry the episode's length
+    with Store.open(tmp_path / "s.zarr") as st:
+        assert st.n_episodes == 2
+        got = st.read_episode(1, ["obs/agentview_image"])["obs/agentview_image"]
+        assert np.array_equal(got, frames[::-1])
+        assert st.episode(1).streams == sorted(["obs/agentview_image", "action"])
+
+
+def test_a_file_that_changes_between_the_plan_and_the_check_is_refused(files: list[Path], tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """With worker processes the episodes are planned before the files are checked (so the
+    workers start meanwhile): a file whose episodes differ between the two reads is refused, and
+    nothing is written."""
+    from ldp_data.errors import SourceError
+
+    keys = RobomimicSource.episode_keys
+    calls = {"n": 0}
+
+    def shifting(self: RobomimicSource) -> list[str]:
+        calls["n"] += 1
+        return keys(self)[:-1] if calls["n"] == 1 else keys(self)
+
+    monkeypatch.setattr(RobomimicSource, "episode_keys", shifting)
+    with pytest.raises(SourceError, match=r"a\.hdf5: changed while it was being checked"):
+        _ingest(files, tmp_path / "s.zarr", 2, fpc=1)
+    assert not (tmp_path / "s.zarr").exists()  # a failed first ingest leaves nothing

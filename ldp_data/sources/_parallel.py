@@ -25,13 +25,14 @@ import multiprocessing as mp
 import pickle
 import queue
 import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Sequence
 from typing import TYPE_CHECKING, Any
 
 from ldp_data.errors import ConfigError
 
 if TYPE_CHECKING:
     from ldp_data.sources.base import EpisodeSource
+    from ldp_data.store._direct import FrameEncoding
     from ldp_data.store.store import PreparedEpisode
 
 QUEUE_DEPTH = 2
@@ -79,9 +80,10 @@ def _picklable(v: Any) -> bool:
 
 
 def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[Task], out: Any,
-             stop: Any) -> None:
+             stop: Any, encodings: Callable[[], dict[str, FrameEncoding]] | None = None) -> None:
     """Run ``tasks`` in order; put ``("ep", PreparedEpisode)`` items, then ``("end", warnings)``
-    per task; on an error ``("error", packed)`` and return."""
+    per task; on an error ``("error", packed)`` and return. ``encodings()``: the writer's frame
+    encodings as last heard, to compress with (:func:`~ldp_data.store.store.prepare_episode`)."""
     from ldp_data.store.store import prepare_episode
 
     def put(item: Any) -> bool:
@@ -103,7 +105,7 @@ def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[T
                 src, current = factories[s](), s
             it = src.iter_episodes() if positions is None else src.iter_episodes_at(positions)
             for ep in it:
-                if not put(("ep", prepare_episode(ep))):
+                if not put(("ep", prepare_episode(ep, encodings() if encodings is not None else None))):
                     return
             if not put(("end", list(src.warnings))):
                 return
@@ -114,21 +116,55 @@ def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[T
             src.close()
 
 
-def _process_main(factories: bytes, tasks: list[Task], out: Any, stop: Any) -> None:
-    _produce(pickle.loads(factories), tasks, out, stop)
+class _Heard:
+    """A worker process's view of the writer's frame encodings: the latest it was sent."""
+
+    def __init__(self, inbox: Any, first: dict[str, FrameEncoding]) -> None:
+        self.inbox, self.latest = inbox, first
+
+    def __call__(self) -> dict[str, FrameEncoding]:
+        with contextlib.suppress(queue.Empty):
+            while True:
+                self.latest = self.inbox.get_nowait()
+        return self.latest
+
+
+def _process_main(factories: bytes, tasks: list[Task], out: Any, stop: Any, inbox: Any = None,
+                  first: dict[str, FrameEncoding] | None = None) -> None:
+    _produce(pickle.loads(factories), tasks, out, stop, _Heard(inbox, first or {}) if inbox is not None else None)
     if stop.is_set():  # the writer stopped listening: exit without flushing what it will not read
         out.cancel_join_thread()
 
 
-def prepared_episodes(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task],
-                      workers: int) -> Iterator[tuple[int, PreparedEpisode | None, list[str]]]:
-    """Yield ``(source number, prepared episode, [])`` in task order, and ``(source, None,
-    warnings)`` when a task ends. Workers are stopped when the caller stops iterating."""
-    from ldp_data.store.store import prepare_episode
+def prepared_episodes(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], workers: int,
+                      encodings: Callable[[], dict[str, FrameEncoding]] | None = None,
+                      ) -> Generator[tuple[int, PreparedEpisode | None, list[str]], None, None]:
+    """Start the workers now; the generator returned yields ``(source number, prepared episode,
+    [])`` in task order, and ``(source, None, warnings)`` when a task ends. Closing it (or
+    leaving a ``contextlib.closing`` block) stops the workers. Started before the caller checks
+    its files, worker processes spend their start-up beside that check.
 
+    ``encodings`` (the writer's :meth:`~ldp_data.store.store.Store.frame_encodings`) is asked
+    before the workers start and again each time the caller comes back for an episode (it has
+    appended the last one, which may have made new streams); worker processes are sent what
+    changed. Worker processes then hand over those streams compressed; inline reading
+    (``workers=0``) and the one reader thread (``1``) leave compression to the writer."""
     if workers < 0:
         raise ConfigError(f"--workers: must be 0 or more, got {workers}")
+    gen = _feed(factories, tasks, workers, encodings)
+    next(gen)  # runs up to the workers' start
+    return gen
+
+
+def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], workers: int,
+          encodings: Callable[[], dict[str, FrameEncoding]] | None,
+          ) -> Generator[tuple[int, PreparedEpisode | None, list[str]], None, None]:
+    """:func:`prepared_episodes`' generator: its first item (``None``-filled) marks the workers started."""
+    from ldp_data.store.store import prepare_episode
+
     if workers == 0:
+        yield -1, None, []
+
         for s, positions in tasks:
             with factories[s]() as src:
                 for ep in (src.iter_episodes() if positions is None else src.iter_episodes_at(positions)):
@@ -136,9 +172,13 @@ def prepared_episodes(factories: Sequence[Callable[[], EpisodeSource]], tasks: l
                 yield s, None, list(src.warnings)
         return
     n = min(workers, max(len(tasks), 1))
+    heard: dict[str, FrameEncoding] = encodings() if encodings is not None else {}
+    inboxes: list[Any] = []
     if n == 1:
         stop: Any = threading.Event()
         queues: list[Any] = [queue.Queue(maxsize=QUEUE_DEPTH)]
+        # the one reader thread leaves compressing to the writer, which spreads it over threads
+        # (measured: a reader thread that also compressed made the ingest 1.3x slower)
         procs: list[Any] = [threading.Thread(target=_produce, args=(factories, tasks, queues[0], stop),
                                              name="ldp-ingest-reader", daemon=True)]
     else:
@@ -150,11 +190,13 @@ def prepared_episodes(factories: Sequence[Callable[[], EpisodeSource]], tasks: l
         ctx = mp.get_context("spawn")
         stop = ctx.Event()
         queues = [ctx.Queue(maxsize=QUEUE_DEPTH) for _ in range(n)]
-        procs = [ctx.Process(target=_process_main, args=(blob, tasks[w::n], queues[w], stop),
+        inboxes = [ctx.Queue() for _ in range(n)] if encodings is not None else [None] * n
+        procs = [ctx.Process(target=_process_main, args=(blob, tasks[w::n], queues[w], stop, inboxes[w], heard),
                              name=f"ldp-ingest-{w}", daemon=True) for w in range(n)]
     for p in procs:
         p.start()
     try:
+        yield -1, None, []
         for t, (s, _) in enumerate(tasks):
             q, proc = queues[t % n], procs[t % n]
             while True:
@@ -167,6 +209,13 @@ def prepared_episodes(factories: Sequence[Callable[[], EpisodeSource]], tasks: l
                     continue
                 if kind == "ep":
                     yield s, value, []
+                    if encodings is not None:
+                        now = encodings()
+                        if now.keys() != heard.keys():  # a stream was made: tell the workers
+                            heard = now
+                            for box in inboxes:
+                                if box is not None:
+                                    box.put(now)
                 elif kind == "end":
                     yield s, None, value
                     break
@@ -174,6 +223,9 @@ def prepared_episodes(factories: Sequence[Callable[[], EpisodeSource]], tasks: l
                     raise value if isinstance(value, BaseException) else _unpack_error(*value)
     finally:
         stop.set()
+        for box in inboxes:  # a worker that has ended reads no more: do not wait on its pipe at exit
+            if box is not None:
+                box.cancel_join_thread()
         for q in queues:  # unblock workers waiting to put
             with contextlib.suppress(Exception):
                 while True:

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import contextlib
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import h5py
 import numpy as np
@@ -22,6 +22,9 @@ from PIL import Image
 from ldp_data.episode import Episode
 from ldp_data.errors import ConfigError, SourceError
 from ldp_data.store import Store
+
+if TYPE_CHECKING:
+    from ldp_data.store.store import PreparedEpisode
 
 RESIZE_FILTER = "area (PIL BOX) when shrinking, bicubic when enlarging"
 
@@ -215,25 +218,45 @@ def ingest_sources(
     if workers < 0:
         raise ConfigError(f"--workers: must be 0 or more, got {workers}")
     summary = IngestSummary()
-    counts: list[int] = []
-    seekable: list[bool] = []
-    total = 0
-    for make in sources:  # validation pass: nothing is written until every file checks out
-        with make() as src:
-            src.validate()
-            counts.append(len(src.episode_keys()))
-            seekable.append(src.random_access)
-            total += counts[-1]
-            for w in src.warnings:
-                summary.warn(w)
-    if on_total:
-        on_total(total)
-    tasks = plan_tasks(counts, seekable, workers)
+    early = None
+    planned: list[tuple[int, bool]] = []
+    if workers >= 2:  # worker processes take a while to start: they start while the files are checked
+        for make in sources:
+            with make() as src:
+                planned.append((len(src.episode_keys()), src.random_access))
+        tasks = plan_tasks([n for n, _ in planned], [ra for _, ra in planned], workers)
+        early = prepared_episodes(list(sources), tasks, workers, store.frame_encodings)
+    with contextlib.closing(early) if early is not None else contextlib.nullcontext():  # stops the workers
+        counts: list[int] = []
+        seekable: list[bool] = []
+        for make in sources:  # validation pass: nothing is written until every file checks out
+            with make() as src:
+                src.validate()
+                counts.append(len(src.episode_keys()))
+                seekable.append(src.random_access)
+                for w in src.warnings:
+                    summary.warn(w)
+        if early is not None and planned != list(zip(counts, seekable, strict=True)):
+            i = next(i for i, p in enumerate(planned) if p != (counts[i], seekable[i]))
+            with sources[i]() as src:
+                raise SourceError(str(getattr(src, "path", f"source {i + 1}")),
+                                  "changed while it was being checked (its episodes differ between two reads)")
+        if on_total:
+            on_total(sum(counts))
+        return _append_all(store, command, args, summary, on_episode,
+                           early or prepared_episodes(list(sources), plan_tasks(counts, seekable, workers),
+                                                      workers, store.frame_encodings))
+
+
+def _append_all(store: Store, command: str, args: dict[str, Any], summary: IngestSummary,
+                on_episode: Callable[[Episode], None] | None,
+                feed: Generator[tuple[int, PreparedEpisode | None, list[str]], None, None]) -> IngestSummary:
+    """:func:`ingest_sources` once every file checked out: append what ``feed`` hands over."""
     before = store.snapshot()
     with store.operation(command, args) as op:
         try:
             started: set[int] = set()
-            with contextlib.closing(prepared_episodes(list(sources), tasks, workers)) as feed:  # stops the workers
+            with contextlib.closing(feed):  # stops the workers
                 for s, prepared, warnings in feed:
                     if s not in started:
                         started.add(s)

@@ -18,8 +18,11 @@ place of ``zstd`` the same way. Only local stores whose arrays have exactly thes
 from __future__ import annotations
 
 import os
+import threading
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import google_crc32c
 import numpy as np
@@ -30,6 +33,7 @@ from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
 EMPTY = np.uint64(2**64 - 1)
 ENCODE_THREADS = max(1, min(os.cpu_count() or 1, 8))  # chunks of one append compressed at once
 ENCODE_BATCH = 64  # chunks planned, compressed together, then placed (bounds the encoded bytes held)
+_ENCODERS = threading.local()  # per thread: FrameEncoding -> its zstd compressor
 
 
 def _bytes_ok(codec: object) -> bool:
@@ -65,6 +69,81 @@ def _chain_ok(codecs: list[object]) -> bool:
     return len(codecs) == 1 and _bytes_ok(codecs[0])
 
 
+@dataclass(frozen=True)
+class FrameEncoding:
+    """How an array whose chunks hold one row each compresses a row, in a form that pickles.
+
+    A one-row chunk does not depend on where it lands, so an ingest worker given this makes the
+    very bytes the array's appender would (:meth:`encode`), and the writer only places them
+    (:meth:`DirectAppender.append` of :class:`EncodedRows`). ``level`` None: rows stored raw."""
+
+    dtype: str
+    row_shape: tuple[int, ...]
+    level: int | None
+    dictionary: bytes | None = None  # ldp_data.zstd_dict: its dictionary and how zstd reads it
+    dict_type: str = "raw"
+
+    def _compressor(self) -> zstandard.ZstdCompressor | None:
+        if self.level is None:
+            return None
+        mine = getattr(_ENCODERS, "contexts", None)
+        if mine is None:
+            mine = _ENCODERS.contexts = {}
+        cctx = mine.get(self)
+        if cctx is None:
+            if len(mine) > 16:
+                mine.clear()
+            if self.dictionary is not None:
+                from ldp_data.store.zstd_dict import ZstdDictCodec
+
+                cctx = ZstdDictCodec(level=self.level, dictionary=self.dictionary, dict_type=self.dict_type).compressor()
+            else:
+                cctx = zstandard.ZstdCompressor(level=self.level)
+            mine[self] = cctx
+        return cctx
+
+    def fits(self, arr: np.ndarray) -> bool:
+        """Whether ``arr`` (T, *row) has exactly this dtype and row shape (else the writer casts or
+        refuses it, which it must see raw to do)."""
+        return arr.dtype == np.dtype(self.dtype) and tuple(arr.shape[1:]) == self.row_shape
+
+    def encode(self, arr: np.ndarray) -> EncodedRows:
+        cctx = self._compressor()
+        raw = np.ascontiguousarray(arr)
+        if cctx is None:
+            return EncodedRows(self, tuple(r.tobytes() for r in raw))
+        return EncodedRows(self, tuple(cctx.compress(r.data) for r in raw))
+
+
+@dataclass(frozen=True)
+class EncodedRows:
+    """A stream's rows of one episode, each already compressed as its own chunk."""
+
+    encoding: FrameEncoding
+    chunks: tuple[bytes, ...]
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (len(self.chunks), *self.encoding.row_shape)
+
+    @property
+    def dtype(self) -> np.dtype:
+        return np.dtype(self.encoding.dtype)
+
+    def decode(self) -> np.ndarray:
+        """The raw rows again (for a writer that cannot place the bytes as they are)."""
+        enc = self.encoding
+        if enc.dictionary is not None:
+            from ldp_data.store.zstd_dict import ZstdDictCodec
+
+            dctx: Any = ZstdDictCodec(level=enc.level or 3, dictionary=enc.dictionary, dict_type=enc.dict_type).decompressor()
+        else:
+            dctx = zstandard.ZstdDecompressor() if enc.level is not None else None
+        nbytes = int(np.prod(enc.row_shape, dtype=np.int64)) * self.dtype.itemsize
+        raw = b"".join(dctx.decompress(c, max_output_size=nbytes) if dctx is not None else c for c in self.chunks)
+        return np.frombuffer(raw, dtype=self.dtype).reshape(self.shape).copy()
+
+
 class _Layout:
     """Where an array's chunks live and how one is encoded."""
 
@@ -93,6 +172,12 @@ class _Layout:
         self._dict_codec = chain[1] if len(chain) == 2 and hasattr(chain[1], "dictionary") else None
         if self._dict_codec is not None:  # ldp_data.zstd_dict: the same frames, with its dictionary
             self._cctx, self._dctx = self._dict_codec.compressor(), self._dict_codec.decompressor()
+        self.frame_encoding: FrameEncoding | None = None  # set where a chunk holds one row
+        if self.rows_per_chunk == 1:
+            dc = self._dict_codec
+            self.frame_encoding = FrameEncoding(self.dtype.str, self.row_shape, level,
+                                                dc.dictionary if dc is not None else None,
+                                                dc.dict_type if dc is not None else "raw")
 
     def new_decompressor(self) -> zstandard.ZstdDecompressor | None:
         """A fresh decompressor for this layout's chunks (one per thread: they are not thread-safe)."""
@@ -291,14 +376,20 @@ class DirectAppender:
         else:
             self._partial = lay.decode(blob)[:rem].copy() if rem else None
 
-    def append(self, rows: np.ndarray | None, n: int) -> None:
+    def append(self, rows: np.ndarray | EncodedRows | None, n: int) -> None:
         """Append ``n`` rows (``rows`` of shape (n, *row)); ``None`` appends fill values.
 
         The rows are cut into chunks (the first one completing a partly filled chunk), up to
         :data:`ENCODE_BATCH` chunks are compressed together (:meth:`_Layout.encode_many`), then
-        placed in order, each shard file replaced when it fills."""
+        placed in order, each shard file replaced when it fills. :class:`EncodedRows` made with
+        this array's own encoding are placed as they are (decoded first otherwise)."""
         lay = self.lay
         r = lay.rows_per_chunk
+        if isinstance(rows, EncodedRows):
+            if rows.encoding == lay.frame_encoding and self._partial is None and len(rows.chunks) == n:
+                self._place(rows.chunks)
+                return
+            rows = rows.decode()
         if rows is not None:
             rows = np.asarray(rows, dtype=lay.dtype)
         pos = 0
@@ -329,6 +420,19 @@ class DirectAppender:
                     self._encoded = {}
                     self._file_no += 1
             self._partial = partial
+        if self.end % lay.rows_per_file:
+            self._flush()
+
+    def _place(self, chunks: tuple[bytes, ...]) -> None:
+        """Put finished one-row chunks after the current end, replacing each shard as it fills."""
+        lay = self.lay
+        for data in chunks:
+            self._encoded[self.end % lay.chunks_per_file] = data
+            self.end += 1
+            if self.end % lay.rows_per_file == 0:
+                self._flush()
+                self._encoded = {}
+                self._file_no += 1
         if self.end % lay.rows_per_file:
             self._flush()
 

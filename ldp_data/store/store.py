@@ -30,7 +30,7 @@ import traceback
 import uuid
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -59,7 +59,7 @@ from ldp_data.models import (
     StreamSpec,
 )
 from ldp_data.store import _read
-from ldp_data.store._direct import DirectAppender, DirectReader, supported
+from ldp_data.store._direct import DirectAppender, DirectReader, EncodedRows, FrameEncoding, supported
 from ldp_data.store._extra import SCORE_PREFIX, column_attrs, drop_column, is_extra, write_column
 from ldp_data.store._lock import WriterLock
 from ldp_data.store._table import FLUSH_EVERY, Table, create_columns
@@ -349,6 +349,20 @@ class Store:
             self._appenders[key] = DirectAppender(arr, self._local_root, end) if ok and self._local_root else None
         return self._appenders[key]
 
+    def frame_encodings(self) -> dict[str, FrameEncoding]:
+        """Image streams whose chunks hold one frame, appended directly: how each compresses a
+        frame, for ingest workers (:func:`prepare_episode`) to do it beside this writer."""
+        out: dict[str, FrameEncoding] = {}
+        if not self.writable:
+            return out
+        for name, spec in self.info.streams.items():
+            if spec.kind != "image":
+                continue
+            app = self._appender(name, self._data_array(name))
+            if app is not None and app.lay.frame_encoding is not None:
+                out[name] = app.lay.frame_encoding
+        return out
+
     def read_frame(self, stream: str, step: int) -> np.ndarray:
         """One step of one stream by global step index (fast for images): for samplers."""
         if not 0 <= step < self.n_steps:
@@ -544,11 +558,13 @@ class Store:
         dup = self.find_hash(digest)
         if dup is not None:
             return AppendResult(id=None, duplicate=True, duplicate_of=dup)
-        new_specs = self._check_streams(ep)
+        streams: dict[str, Any] = dict(ep.streams)
+        for name, rows in prepared.encoded.items():  # compressed by a worker: kept so where it fits
+            streams[name] = rows if name in self.info.streams else rows.decode()  # a new stream samples frames
+        new_specs = self._check_streams(ep, streams)
 
         start, n = self.info.commit.n_steps, ep.length
         stop = start + n
-        streams = dict(ep.streams)
         action = streams.get("action")
         valid = np.isfinite(action).all(axis=1) if action is not None else np.zeros((n,), dtype=bool)
         streams["action_valid"] = valid
@@ -564,7 +580,7 @@ class Store:
             raise
         return AppendResult(id=self.info.commit.n_episodes - 1, duplicate=False)
 
-    def _write_rows(self, ep: Episode, streams: dict[str, np.ndarray], new_specs: dict[str, StreamSpec],
+    def _write_rows(self, ep: Episode, streams: dict[str, Any], new_specs: dict[str, StreamSpec],
                     start: int, stop: int, digest: str, valid: np.ndarray) -> None:
         n = stop - start
         writes = []
@@ -581,7 +597,8 @@ class Store:
                 self._readers.pop(name, None)
                 continue
             if name in streams:
-                writes.append((arr, slice(start, stop), streams[name]))
+                rows = streams[name]
+                writes.append((arr, slice(start, stop), rows.decode() if isinstance(rows, EncodedRows) else rows))
             elif arr.shape[0] > start and self._maybe_dirty(name, start):
                 spec = all_specs[name]
                 fill = np.full((n, *spec.shape), _fill_for(np.dtype(spec.dtype)), dtype=spec.dtype)
@@ -602,7 +619,7 @@ class Store:
             "terminal_obs": ep.terminal_obs, "source_kind": ep.source_kind,
             "source_uri": ep.source_uri, "source_key": ep.source_key, "content_hash": digest,
             "task": ep.task, "quality": ep.quality or "", "tags": sorted(set(ep.tags)), "splits": {},
-            "streams": sorted(ep.streams), "attrs": ep.attrs, "report": ep.report,
+            "streams": sorted(k for k in streams if k != "action_valid"), "attrs": ep.attrs, "report": ep.report,
         }
         # compression releases the GIL: the big (image) streams go on two threads
         big = [d for d in direct if d[0].lay.chunk_nbytes >= 4096]
@@ -670,9 +687,11 @@ class Store:
         self._root.attrs["ldp_data"] = info.model_dump(mode="json")  # atomic file replace
         self.info = info
 
-    def _check_streams(self, ep: Episode) -> dict[str, StreamSpec]:
+    def _check_streams(self, ep: Episode, streams: dict[str, Any]) -> dict[str, StreamSpec]:
+        """The specs of ``streams`` (the episode's arrays, or :class:`EncodedRows` of existing
+        streams) that the store lacks; raises where one does not fit the store's."""
         new: dict[str, StreamSpec] = {}
-        for name, arr in ep.streams.items():
+        for name, arr in streams.items():
             if name in MANAGED_STREAMS:
                 raise StoreFormatError(f"{ep.source_uri}: {ep.source_key}: '{name}' is managed by the store")
             spec = self.info.streams.get(name)
@@ -828,19 +847,36 @@ _POOL: Any = None
 
 @dataclass(frozen=True)
 class PreparedEpisode:
-    """An episode checked and hashed, ready for :meth:`Store.append_episode`."""
+    """An episode checked and hashed, ready for :meth:`Store.append_episode`; streams in
+    ``encoded`` are no longer in ``episode.streams`` but compressed, one chunk per row."""
 
     episode: Episode
     digest: str
+    encoded: dict[str, EncodedRows] = field(default_factory=dict)
 
 
-def prepare_episode(ep: Episode) -> PreparedEpisode:
+def prepare_episode(ep: Episode, encodings: dict[str, FrameEncoding] | None = None) -> PreparedEpisode:
     """What :meth:`Store.append_episode` does before it touches the store — canonical task name,
     zero-width streams dropped, :meth:`Episode.validate`, the content hash — so an ingest worker
-    can do it beside the writer. Raises what ``append_episode`` would."""
+    can do it beside the writer. Raises what ``append_episode`` would.
+
+    ``encodings`` (:meth:`Store.frame_encodings`, the writer's) also moves the compression of
+    those streams here: a worker hands over finished chunks, smaller to pass than the frames,
+    and the writer only places them. A stream whose dtype or row shape differs stays raw (the
+    writer then casts or refuses it as it would), as do all of an episode with nothing else."""
     ep = _with_canonical_task(ep.without_empty_streams())
     ep.validate()
-    return PreparedEpisode(ep, ep.content_hash())
+    digest = ep.content_hash()
+    if not encodings:
+        return PreparedEpisode(ep, digest)
+    todo = [k for k, enc in encodings.items() if k in ep.streams and enc.fits(ep.streams[k])]
+    if not todo or len(todo) == len(ep.streams):  # the episode's length lives in a stream left raw
+        return PreparedEpisode(ep, digest)
+    import dataclasses
+
+    encoded = {k: encodings[k].encode(ep.streams[k]) for k in todo}
+    rest = dataclasses.replace(ep, streams={k: v for k, v in ep.streams.items() if k not in encoded})
+    return PreparedEpisode(rest, digest, encoded)
 
 
 def _with_canonical_task(ep: Episode) -> Episode:
