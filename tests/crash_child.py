@@ -7,6 +7,8 @@ half-way through writing it. Scenarios:
 
 * ``commit``   append 5 episodes; die inside the 3rd episode's commit (the root ``zarr.json``);
   that episode brings a new stream, ``obs/extra``.
+* ``group``    append 8 episodes in groups of 3 (``Store.grouped_commits``); die inside the root
+  ``zarr.json`` write of the 2nd group's commit (``inside``) or after the 8th append (``after``).
 * ``rowcopy``  append 70 tiny episodes; die inside the batched copy of the 64 pending table rows
   into the column arrays (at the 3rd column chunk file of that copy, not the resizes before it).
 * ``label``    label every episode (optimal, quality and a tag: three columns); die after the
@@ -114,10 +116,10 @@ def main() -> None:
     if SCENARIO == "commit":
         commits = [0]
 
-        def commit(self: Store, info: object) -> None:
+        def commit(self: Store, info: object, **kw: object) -> None:
             commits[0] += 1
             STATE["armed"] = commits[0] == 3  # the 3rd episode's data and row are written
-            real_commit(self, info)  # type: ignore[arg-type]
+            real_commit(self, info, **kw)  # type: ignore[arg-type]
 
         store_mod.Store._commit = commit  # type: ignore[method-assign]
         codec = sys.argv[3] if len(sys.argv) > 3 else "zstd:3"
@@ -127,6 +129,13 @@ def main() -> None:
                 if i == 2:  # the killed episode also brings a new stream (created before its commit)
                     ep.streams["obs/extra"] = np.ones((7, 2), np.float32)
                 st.append_episode(ep)
+    elif SCENARIO == "group":  # grouped commits of 3 appends; killed inside the 2nd group's commit or after 8
+        inside = sys.argv[3] == "inside"
+        with Store.open_or_create(STORE) as st, st.operation("test"), st.grouped_commits(1e9, 3):
+            for i in range(8):
+                st.append_episode(make_episode(7, seed=i))
+                STATE["armed"] = inside and i >= 3  # the next root write is the 2nd group's commit
+            die()
     elif SCENARIO == "rowcopy":
         STATE.update(under=STORE / "meta" / "episodes", kill_at=3, chunks_only=True)  # not the resizes
         with Store.open_or_create(STORE) as st, st.operation("test"):

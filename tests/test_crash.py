@@ -81,6 +81,22 @@ def test_kill_inside_the_commit_write(tmp_path: Path, codec: str) -> None:
         np.testing.assert_array_equal(rows, np.zeros((4, 16, 16, 3), np.uint8))
 
 
+@pytest.mark.parametrize(("when", "kept"), [("inside", 3), ("after", 6)])
+def test_kill_with_grouped_commits(tmp_path: Path, when: str, kept: int) -> None:
+    """Appends committed in groups of 3: killed inside the 2nd group's root write, the store is
+    the 1st group's (the files the killed commit counted on were written, but its commit point
+    was not); killed after 8 appends, it is the first 2 groups' 6 episodes. A rerun of all 8 in
+    groups skips the committed ones and gives the clean build of all 8."""
+    store = tmp_path / "killed.zarr"
+    kill_child(store, "group", when)
+    eps = [make_episode(7, seed=i) for i in range(8)]
+    assert store_fingerprint(store) == build(tmp_path / "clean_kept.zarr", eps[:kept])
+    with Store.open(store, mode="a") as st, st.operation("rerun"), st.grouped_commits(1e9, 3):
+        results = [st.append_episode(e) for e in eps]
+    assert [r.duplicate for r in results] == [True] * kept + [False] * (8 - kept)
+    assert store_fingerprint(store) == build(tmp_path / "clean.zarr", eps)
+
+
 def test_kill_during_the_batched_table_row_copy(tmp_path: Path) -> None:
     """> 64 episodes: the append that moves the 64 pending table rows into the column arrays is
     killed part-way through those column writes. Every committed row survives intact."""

@@ -146,9 +146,9 @@ def test_workers_hand_over_compressed_frames(files: list[Path], tmp_path: Path, 
     placed: list[int] = []
     place = _direct.DirectAppender._place
 
-    def counting(self: _direct.DirectAppender, chunks: tuple[bytes, ...]) -> None:
+    def counting(self: _direct.DirectAppender, chunks: tuple[bytes, ...], flush: bool) -> None:
         placed.append(len(chunks))
-        place(self, chunks)
+        place(self, chunks, flush)
 
     monkeypatch.setattr(_direct.DirectAppender, "_place", counting)
     for name, w in (("serial.zarr", 0), ("par.zarr", workers)):

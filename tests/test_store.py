@@ -296,3 +296,54 @@ def test_reader_survives_a_writer_replacing_its_shard(store_path: Path) -> None:
     reader.close()  # descriptors closed (as when evicted), indexes kept
     reader._last = None
     np.testing.assert_array_equal(reader.row(4), first.streams["obs/agentview_image"][4])
+
+
+def test_grouped_commits(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Inside ``grouped_commits`` an append is readable by its writer at once; another reader
+    sees whole groups (committed when due and on leaving); a failed append takes the store back
+    to the group's last commit, and appending goes on from there."""
+    from ldp_data.store import store as store_mod
+
+    path = tmp_path / "g.zarr"
+    eps = [make_episode(5 + i, seed=i) for i in range(4)]
+
+    def committed() -> int:
+        with Store.open(path) as other:
+            return other.n_episodes
+
+    with Store.create(path) as st, st.grouped_commits(1e9, 2):
+        st.append_episode(eps[0])
+        np.testing.assert_array_equal(st.read_episode(0)["obs/agentview_image"], eps[0].streams["obs/agentview_image"])
+        assert st.n_episodes == 1 and committed() == 0
+        st.append_episode(eps[1])  # the group is due
+        assert committed() == 2
+        st.append_episode(eps[2])
+        assert committed() == 2
+    assert committed() == 3  # leaving commits the last group
+    with Store.open(path) as other:
+        for i in range(3):
+            np.testing.assert_array_equal(other.read_episode(i)["obs/agentview_image"],
+                                          eps[i].streams["obs/agentview_image"])
+
+    path = tmp_path / "fail.zarr"
+    real = store_mod.write_concurrently
+    with Store.create(path) as st, st.grouped_commits(1e9, 10):
+        st.append_episode(eps[0])
+        st.append_episode(eps[1])
+        calls = {"n": 0}
+
+        def failing(writes: list) -> None:
+            calls["n"] += 1
+            if calls["n"] == 1:
+                raise OSError("disk full")
+            real(writes)
+
+        monkeypatch.setattr(store_mod, "write_concurrently", failing)
+        with pytest.raises(OSError, match="disk full"):
+            st.append_episode(eps[2])
+        assert st.n_episodes == 0 and st.n_steps == 0  # the group's last commit: none yet
+        assert st.append_episode(eps[3]).id == 0
+    with Store.open(path) as other:
+        assert [r.source_key for r in other.episodes()] == [eps[3].source_key]
+        np.testing.assert_array_equal(other.read_episode(0)["obs/agentview_image"], eps[3].streams["obs/agentview_image"])
+        assert other.array("obs/agentview_image").shape[0] == eps[3].length

@@ -202,9 +202,10 @@ def ingest_sources(
 ) -> IngestSummary:
     """Validate every source, then append their episodes; on any error undo the whole command.
 
-    ``sources`` are factories so each file is opened only while it is read. If the process is
-    killed instead, every whole episode appended so far stays committed and a rerun skips them
-    as duplicates.
+    ``sources`` are factories so each file is opened only while it is read. Appends are
+    committed in groups (:meth:`Store.grouped_commits`, at least every half second). If the
+    process is killed instead, every whole episode committed so far stays, and a rerun skips
+    them as duplicates and adds the rest.
 
     ``workers``: who reads, decodes, checks and hashes episodes while this thread compresses and
     commits them (``sources/_parallel.py``): 0 inline (the default: one episode in memory at a
@@ -256,7 +257,7 @@ def _append_all(store: Store, command: str, args: dict[str, Any], summary: Inges
     with store.operation(command, args) as op:
         try:
             started: set[int] = set()
-            with contextlib.closing(feed):  # stops the workers
+            with contextlib.closing(feed), store.grouped_commits():  # stops the workers; commits the last group
                 for s, prepared, warnings in feed:
                     if s not in started:
                         started.add(s)

@@ -346,6 +346,7 @@ class DirectAppender:
         self._file_no = end // self.lay.rows_per_file
         self._encoded: dict[int, bytes] = {}  # chunk index within the open file -> bytes
         self._partial: np.ndarray | None = None  # raw rows [chunk start, end) of a partly filled chunk
+        self.unflushed = False  # the file holding the end has rows not yet written (flush=False)
         if end % self.lay.rows_per_file:
             self._load_open_file()
 
@@ -376,18 +377,21 @@ class DirectAppender:
         else:
             self._partial = lay.decode(blob)[:rem].copy() if rem else None
 
-    def append(self, rows: np.ndarray | EncodedRows | None, n: int) -> None:
+    def append(self, rows: np.ndarray | EncodedRows | None, n: int, *, flush: bool = True) -> None:
         """Append ``n`` rows (``rows`` of shape (n, *row)); ``None`` appends fill values.
 
         The rows are cut into chunks (the first one completing a partly filled chunk), up to
         :data:`ENCODE_BATCH` chunks are compressed together (:meth:`_Layout.encode_many`), then
         placed in order, each shard file replaced when it fills. :class:`EncodedRows` made with
-        this array's own encoding are placed as they are (decoded first otherwise)."""
+        this array's own encoding are placed as they are (decoded first otherwise).
+
+        The file holding the new end is written at once, or with ``flush=False`` only by
+        :meth:`flush` (a store committing appends in groups writes it once per group)."""
         lay = self.lay
         r = lay.rows_per_chunk
         if isinstance(rows, EncodedRows):
             if rows.encoding == lay.frame_encoding and self._partial is None and len(rows.chunks) == n:
-                self._place(rows.chunks)
+                self._place(rows.chunks, flush)
                 return
             rows = rows.decode()
         if rows is not None:
@@ -420,10 +424,9 @@ class DirectAppender:
                     self._encoded = {}
                     self._file_no += 1
             self._partial = partial
-        if self.end % lay.rows_per_file:
-            self._flush()
+        self._end_file(flush)
 
-    def _place(self, chunks: tuple[bytes, ...]) -> None:
+    def _place(self, chunks: tuple[bytes, ...], flush: bool) -> None:
         """Put finished one-row chunks after the current end, replacing each shard as it fills."""
         lay = self.lay
         for data in chunks:
@@ -433,8 +436,19 @@ class DirectAppender:
                 self._flush()
                 self._encoded = {}
                 self._file_no += 1
-        if self.end % lay.rows_per_file:
+        self._end_file(flush)
+
+    def _end_file(self, flush: bool) -> None:
+        """After an append: write the partly filled file at the end, now or at :meth:`flush`."""
+        self.unflushed = bool(self.end % self.lay.rows_per_file) and not flush
+        if flush and self.end % self.lay.rows_per_file:
             self._flush()
+
+    def flush(self) -> None:
+        """Write the partly filled file at the end if an append left it to this."""
+        if self.unflushed:
+            self._flush()
+            self.unflushed = False
 
     def _flush(self) -> None:
         lay = self.lay

@@ -67,6 +67,8 @@ from ldp_data.store._text import TextColumn, create_text_column
 from ldp_data.store.query import Query, as_query
 
 MANAGED_STREAMS = ("action_valid",)
+GROUP_SECONDS = 0.5  # grouped_commits(): commit at least this often ...
+GROUP_EPISODES = 64  # ... and after at most this many appends
 _BUILD_PREFIX = ".{name}.ldp-new-"  # hidden sibling a new store is built in before its rename
 LOWDIM_CHUNK = 4096
 
@@ -174,6 +176,8 @@ class Store:
         self._appenders: dict[str, DirectAppender | None] = {}
         self._readers: dict[str, DirectReader | None] = {}
         self._created: str | None = None  # "path" / "dir" when this process created the store
+        self._group: _Group | None = None  # set inside grouped_commits()
+        self._unflushed = False  # an appender holds rows that a grouped commit has not written yet
         if writable:
             self._recover()
         else:  # a writer killed mid-way through a label / split: show the journalled edit whole
@@ -291,6 +295,7 @@ class Store:
 
     def close(self) -> None:
         if self.writable and self._lock is not None:
+            self._end_group()
             self.flush_table()
             self._trim()  # leave arrays exactly as long as the data, for plain-zarr readers
         if self._lock is not None:
@@ -336,6 +341,8 @@ class Store:
         return arr
 
     def _reader(self, name: str) -> DirectReader | None:
+        if self._unflushed:
+            self._flush_appenders()
         if name not in self._readers:
             arr = self._data_array(name)
             ok = self._local_root is not None and supported(arr, self._local_root)
@@ -383,6 +390,8 @@ class Store:
 
     def _read_cache(self) -> _read.ReadCache:
         """Low-dim streams and the episode index, valid for the current commit (``_read.py``)."""
+        if self._unflushed:  # reading what this writer appended in a group not yet written
+            self._flush_appenders()
         cache = self.__dict__.get("_rcache")
         if cache is None:
             cache = self.__dict__["_rcache"] = _read.ReadCache()
@@ -457,6 +466,8 @@ class Store:
 
     def array(self, stream: str) -> zarr.Array:
         """The whole concatenated zarr array of ``stream`` (rows past ``n_steps`` are not data)."""
+        if self._unflushed:
+            self._flush_appenders()
         if stream not in self.info.streams:
             raise StoreError(f"{self.path}: no stream '{stream}' (streams: {', '.join(self.info.streams)})")
         return self._root[f"data/{stream}"]
@@ -577,6 +588,7 @@ class Store:
             self._arrays.clear()  # in-memory append state may be ahead of the disk: rebuild it
             self._appenders.clear()
             self._readers.clear()
+            self._abandon_group()
             raise
         return AppendResult(id=self.info.commit.n_episodes - 1, duplicate=False)
 
@@ -624,12 +636,14 @@ class Store:
         # compression releases the GIL: the big (image) streams go on two threads
         big = [d for d in direct if d[0].lay.chunk_nbytes >= 4096]
         small = [d for d in direct if d[0].lay.chunk_nbytes < 4096]
+        now = self._group is None  # in a group the files at the ends are written when it commits
         for app, rows in small:
-            app.append(rows, n)
+            app.append(rows, n, flush=now)
         if len(big) > 1:
-            list(_pool().map(lambda d: d[0].append(d[1], n), big))
+            list(_pool().map(lambda d: d[0].append(d[1], n, flush=now), big))
         elif big:
-            big[0][0].append(big[0][1], n)
+            big[0][0].append(big[0][1], n, flush=now)
+        self._unflushed = self._unflushed or not now
         writes.extend(self.table.big_writes(i, row))
         # a new commit record: its streams and pending rows are new containers; the specs and
         # rows inside are shared with the last record, which nothing edits in place (an append
@@ -649,7 +663,7 @@ class Store:
             raise
         info.commit = CommitState(n_episodes=i + 1, n_steps=stop, revision=info.commit.revision + 1,
                                   table_rows=table_rows)
-        self._commit(info)
+        self._commit(info, grouped=True)
         if self._hashes is not None:
             self._hashes[digest] = i
 
@@ -683,9 +697,71 @@ class Store:
         self._hashes = None
         self._recover()
 
-    def _commit(self, info: StoreInfo) -> None:
+    def _commit(self, info: StoreInfo, *, grouped: bool = False) -> None:
+        """Make ``info`` the store's state: every file it counts on written, then the root record
+        (an atomic file replace: the commit point). An append (``grouped``) inside
+        :meth:`grouped_commits` only becomes the state in memory until its group is due."""
+        g = self._group
+        if grouped and g is not None:
+            self.info = info
+            g.pending += 1
+            if g.pending < g.max_episodes and time.monotonic() - g.since < g.every_s:
+                return
+        self._flush_appenders()
         self._root.attrs["ldp_data"] = info.model_dump(mode="json")  # atomic file replace
         self.info = info
+        if g is not None:
+            g.durable, g.pending, g.since = info, 0, time.monotonic()
+
+    @contextlib.contextmanager
+    def grouped_commits(self, every_s: float = GROUP_SECONDS, max_episodes: int = GROUP_EPISODES) -> Iterator[None]:
+        """Inside, appends are committed in groups: when ``every_s`` seconds or ``max_episodes``
+        appends have passed since the last commit, and on leaving. An append is visible to this
+        process at once; other readers, and a rerun after the process is killed, see whole groups.
+
+        One commit per append writes the chunk or shard file at each stream's end and the root
+        record every time (measured on real 150-step episodes: ~20 ms an append, most of the
+        writer's time); in a group each is written once. A kill loses at most the appends of the
+        last ``every_s`` seconds, which a rerun of the same ingest adds again (the ones committed
+        are skipped as duplicates). A failed append undoes its group (the ingest commands undo
+        the whole command anyway)."""
+        self._check_writable()
+        if self._group is not None:  # nested: the outer group covers it
+            yield
+            return
+        self._group = _Group(every_s, max_episodes, self.info, 0, time.monotonic())
+        try:
+            yield
+        finally:
+            self._end_group()
+
+    def _end_group(self) -> None:
+        g, self._group = self._group, None
+        if g is not None and self.writable and self.info is not g.durable:
+            self._commit(self.info)
+
+    def _abandon_group(self) -> None:
+        """After a failed append inside a group: back to the group's last commit, as on disk."""
+        g = self._group
+        if g is None or self.info is g.durable:
+            return
+        self.info = g.durable
+        g.pending = 0
+        self._unflushed = False
+        self.table = self._load_table(self.info)
+        self._hashes = None
+        self._trim()
+
+    def _flush_appenders(self) -> None:
+        """Write the files that appends in a group left at the streams' ends."""
+        if not self._unflushed:
+            return
+        apps = [a for a in self._appenders.values() if a is not None and a.unflushed]
+        if len(apps) > 1:
+            list(_pool().map(DirectAppender.flush, apps))
+        elif apps:
+            apps[0].flush()
+        self._unflushed = False
 
     def _check_streams(self, ep: Episode, streams: dict[str, Any]) -> dict[str, StreamSpec]:
         """The specs of ``streams`` (the episode's arrays, or :class:`EncodedRows` of existing
@@ -843,6 +919,17 @@ class Store:
 
 
 _POOL: Any = None
+
+
+@dataclass
+class _Group:
+    """The state of :meth:`Store.grouped_commits`: the last commit written and since when."""
+
+    every_s: float
+    max_episodes: int
+    durable: StoreInfo
+    pending: int
+    since: float
 
 
 @dataclass(frozen=True)
