@@ -130,11 +130,11 @@ KILL_SCRIPT = textwrap.dedent(
     commits = [0]
     if where == "commit":
         real_commit = store_mod.Store._commit
-        def commit(self, info):
+        def commit(self, info, **kw):
             commits[0] += 1
             if commits[0] == 3:      # data and table row of the 3rd episode written, not committed
                 os.kill(os.getpid(), signal.SIGKILL)
-            real_commit(self, info)
+            real_commit(self, info, **kw)
         store_mod.Store._commit = commit
     else:
         from ldp_data.store import _direct

@@ -173,15 +173,16 @@ class Table:
         if self.version != 2:
             raise AssertionError("a version-1 table is read-only")  # Store refuses to open it for writing
 
-    def big_writes(self, i: int, row: dict[str, Any]) -> list[Any]:
-        """Writes of row ``i``'s big columns (past the commit point), issued with the episode's data."""
+    def big_writes(self, i: int, row: dict[str, Any], *, flush: bool = True) -> list[Any]:
+        """Writes of row ``i``'s big columns (past the commit point), issued with the episode's
+        data (``flush=False``: the files at the columns' ends left to :meth:`unflushed`)."""
         self._check_writable()
         writes = []
         for name in BIG_COLUMNS:
             value = _encode(name, row.get(name, COLUMNS[name][1]))
             column = self.text[name]
             if column.rows == i:
-                writes += column.append([value])
+                writes += column.append([value], flush=flush)
             else:
                 byte_writes, offset_writes = column.put(np.array([i]), [value])
                 writes += byte_writes + offset_writes
@@ -209,6 +210,10 @@ class Table:
                 arr.resize((_capacity(hi),))
             writes.append((arr, slice(lo, hi), np.asarray(vals, dtype=dtype)))
         return writes
+
+    def unflushed(self) -> list[Any]:
+        """The text columns' appenders holding rows not yet written (a grouped commit's)."""
+        return [a for column in self.text.values() for a in column.unflushed()]
 
     def apply_row(self, i: int, row: dict[str, Any]) -> None:
         """After commit: reflect a written row in memory."""

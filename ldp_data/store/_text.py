@@ -171,10 +171,11 @@ class TextColumn:
             self.offsets.resize((_grow(self.offsets.shape[0], need, OFFSETS_CHUNK), 2))
         return blob, ranges, start
 
-    def append(self, values: list[str]) -> list[Any]:
+    def append(self, values: list[str], *, flush: bool = True) -> list[Any]:
         """Writes of ``values`` as the next rows, past the commit point (issue them in any order):
         on a local store direct appends (callables) that keep each array's open chunk in memory,
-        else zarr writes ``(array, selection, value)``."""
+        else zarr writes ``(array, selection, value)``. ``flush=False``: the direct appends leave
+        the files at the end to :meth:`unflushed`'s ``flush`` (a grouped commit)."""
         lo = self.rows
         if self._apps is None and self._local_root is not None and supported(self.data, self._local_root) \
                 and supported(self.offsets, self._local_root):
@@ -187,10 +188,14 @@ class TextColumn:
         blob, ranges, start = self._place(np.arange(lo, lo + len(values)), values)
         if heap.end != start or offs.end != lo:
             raise AssertionError(f"{self.where}: appender out of step")  # a write went around it
-        out: list[Any] = [partial(offs.append, ranges, len(values))]
+        out: list[Any] = [partial(offs.append, ranges, len(values), flush=flush)]
         if blob:
-            out.append(partial(heap.append, np.frombuffer(blob, dtype=np.uint8), len(blob)))
+            out.append(partial(heap.append, np.frombuffer(blob, dtype=np.uint8), len(blob), flush=flush))
         return out
+
+    def unflushed(self) -> list[DirectAppender]:
+        """This column's appenders holding rows not yet written (``append(..., flush=False)``)."""
+        return [a for a in self._apps or () if a.unflushed]
 
     def put(self, ids: np.ndarray, values: list[str]) -> tuple[list[tuple[zarr.Array, Any, Any]],
                                                                list[tuple[zarr.Array, Any, Any]]]:

@@ -619,9 +619,10 @@ class Store:
         ends = self._meta_array("episode_ends")
         if ends.shape[0] < i + 1:
             ends.resize((_grow(ends.shape[0], i + 1, ends.chunks[0]),))
+        now = self._group is None  # in a group the files at the ends are written when it commits
         ends_app = self._appender("meta/episode_ends", ends)
         if ends_app is not None:
-            ends_app.append(np.array([stop], dtype=np.int64), 1)
+            ends_app.append(np.array([stop], dtype=np.int64), 1, flush=now)
         else:
             writes.append((ends, i, np.int64(stop)))
         row = {
@@ -636,7 +637,6 @@ class Store:
         # compression releases the GIL: the big (image) streams go on two threads
         big = [d for d in direct if d[0].lay.chunk_nbytes >= 4096]
         small = [d for d in direct if d[0].lay.chunk_nbytes < 4096]
-        now = self._group is None  # in a group the files at the ends are written when it commits
         for app, rows in small:
             app.append(rows, n, flush=now)
         if len(big) > 1:
@@ -644,7 +644,7 @@ class Store:
         elif big:
             big[0][0].append(big[0][1], n, flush=now)
         self._unflushed = self._unflushed or not now
-        writes.extend(self.table.big_writes(i, row))
+        writes.extend(self.table.big_writes(i, row, flush=now))
         # a new commit record: its streams and pending rows are new containers; the specs and
         # rows inside are shared with the last record, which nothing edits in place (an append
         # per episode: a deep copy of the growing record cost more than the rest of the commit)
@@ -756,7 +756,7 @@ class Store:
         """Write the files that appends in a group left at the streams' ends."""
         if not self._unflushed:
             return
-        apps = [a for a in self._appenders.values() if a is not None and a.unflushed]
+        apps = [a for a in self._appenders.values() if a is not None and a.unflushed] + self.table.unflushed()
         if len(apps) > 1:
             list(_pool().map(DirectAppender.flush, apps))
         elif apps:
