@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import sys
 import textwrap
@@ -347,3 +348,23 @@ def test_grouped_commits(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Non
         assert [r.source_key for r in other.episodes()] == [eps[3].source_key]
         np.testing.assert_array_equal(other.read_episode(0)["obs/agentview_image"], eps[3].streams["obs/agentview_image"])
         assert other.array("obs/agentview_image").shape[0] == eps[3].length
+
+
+def test_grouped_commits_write_the_same_files(tmp_path: Path) -> None:
+    """A store appended in groups (partly filled chunks compressed only when the group is
+    written, shards filling mid-group) holds the same data files, byte for byte, as one
+    committed per append; and the same episodes."""
+    eps = [make_episode(5 + 3 * i, seed=i) for i in range(9)]
+    for name, size in (("one.zarr", 0), ("grouped.zarr", 4)):
+        with Store.create(tmp_path / name, steps_per_shard=16) as st, st.operation("test"):
+            with st.grouped_commits(1e9, size) if size else contextlib.nullcontext():
+                for e in eps:
+                    st.append_episode(e)
+
+    def files(root: Path) -> dict[str, bytes]:
+        return {str(p.relative_to(root)): p.read_bytes() for sub in ("data", "meta/episode_ends")
+                for p in sorted((root / sub).rglob("*")) if p.is_file() and p.name != "zarr.json"}
+
+    one, grouped = files(tmp_path / "one.zarr"), files(tmp_path / "grouped.zarr")
+    assert len(one) > 10 and grouped == one
+    assert store_fingerprint(tmp_path / "grouped.zarr") == store_fingerprint(tmp_path / "one.zarr")

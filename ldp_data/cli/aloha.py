@@ -74,7 +74,8 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         ] = DEFAULT_IMAGE_CODEC,
         workers: Annotated[int, typer.Option(
             "--workers", "-j", help="Read, decode (JPEG), resize and hash episodes on: 0 this thread, 1 one reader "
-            "thread, N>=2 N processes, one file each (episodes are still appended in file order).")] = 1,
+            "thread, N>=2 N processes, one file each, which also compress the frames (episodes are still appended in "
+            "file order).")] = 1,
         json_out: JsonOpt = False,
     ) -> None:
         """Ingest ACT/ALOHA episode_N.hdf5 files (sim, or real with JPEG-compressed cameras).

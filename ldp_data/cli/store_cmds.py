@@ -90,7 +90,8 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         num_shards: NumShardsOpt = None,
         workers: Annotated[int, typer.Option(
             "--workers", "-j", help="Read, decode, resize and hash episodes on: 0 this thread, 1 one reader thread, "
-            "N>=2 N processes (episodes are still appended in file order: the store is the same).")] = 1,
+            "N>=2 N processes, which also compress the frames (episodes are still appended in file order: the store "
+            "is the same).")] = 1,
         json_out: JsonOpt = False,
     ) -> None:
         """Ingest robomimic HDF5 files (demos, or rollouts in robomimic format).

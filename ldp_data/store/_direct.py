@@ -344,7 +344,7 @@ class DirectAppender:
         self.lay = _Layout(arr, local_root)
         self.end = end
         self._file_no = end // self.lay.rows_per_file
-        self._encoded: dict[int, bytes] = {}  # chunk index within the open file -> bytes
+        self._encoded: dict[int, bytes | None] = {}  # chunk index within the open file -> bytes (None: _partial's)
         self._partial: np.ndarray | None = None  # raw rows [chunk start, end) of a partly filled chunk
         self.unflushed = False  # the file holding the end has rows not yet written (flush=False)
         if end % self.lay.rows_per_file:
@@ -416,7 +416,13 @@ class DirectAppender:
                     partial = np.array(block)
                 takes.append(take)
                 pos += take
-            for data, take in zip(lay.encode_many(blocks), takes, strict=True):
+            # a chunk left partly filled by an append that does not flush is compressed when it is
+            # written (the next append usually completes it first, so it is compressed only once)
+            lazy = not flush and partial is not None and pos >= n
+            datas: list[bytes | None] = list(lay.encode_many(blocks[:-1] if lazy else blocks))
+            if lazy:
+                datas.append(None)
+            for data, take in zip(datas, takes, strict=True):
                 self._encoded[(self.end // r) % lay.chunks_per_file] = data
                 self.end += take
                 if self.end % lay.rows_per_file == 0:
@@ -452,6 +458,12 @@ class DirectAppender:
 
     def _flush(self) -> None:
         lay = self.lay
+        for j, data in self._encoded.items():
+            if data is None:  # the partly filled chunk, left uncompressed by a deferred append
+                assert self._partial is not None
+                padded = lay.empty_chunk()
+                padded[: self._partial.shape[0]] = self._partial
+                self._encoded[j] = lay.encode(padded)
         path = lay.file_for(self._file_no)
         if not lay.sharded:
             _atomic_write(path, [self._encoded[0]])

@@ -597,6 +597,13 @@ class Collection:
     def add_stream_spec(self, name: str, spec: StreamSpec) -> None:
         raise self._read_only("register streams")
 
+    def grouped_commits(self, every_s: float = 0.5, max_episodes: int = 64) -> contextlib.AbstractContextManager[None]:
+        raise self._read_only("take new episodes")
+
+    def frame_encodings(self) -> dict[str, Any]:
+        """Nothing: a collection takes no new episodes, so no ingest worker compresses for it."""
+        return {}
+
     @contextlib.contextmanager
     def operation(self, command: str, args: dict[str, Any] | None = None) -> Iterator[ProvenanceRecord]:
         """One provenance record per shard; the yielded record's ``summary`` is copied to each."""

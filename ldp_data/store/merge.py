@@ -187,29 +187,37 @@ def _copy_all(dest: Any, shards: list[tuple[str, Any, int]], args: dict[str, Any
         try:
             # dest id -> (splits, trim head, trim tail, scores) from the source, and whether it is new
             carried: dict[int, tuple[dict[str, str], int, int, dict[str, float], bool]] = {}
-            for label, st, n in shards:
-                for rec in st.episodes()[:n]:
-                    res.episodes_in += 1
-                    ep = read_whole(st, rec)
-                    got = dest.append_episode(ep)
-                    if got.duplicate:
-                        res.duplicates.append({"source": f"{label}: episode {rec.id} ({rec.source_uri}:{rec.source_key})",
-                                               "existing_id": got.duplicate_of})
-                        dest_id, new = int(got.duplicate_of), False
-                    else:
-                        dest_id, new = int(got.id), True
-                        res.added.append(dest_id)
-                        res.steps_added += ep.length
-                    if dest_id not in carried or (new and not carried[dest_id][4]):
-                        carried[dest_id] = (dict(rec.splits), rec.trim_head, rec.trim_tail, dict(rec.scores), new)
-                    if on_episode:
-                        on_episode()
+            with dest.grouped_commits():
+                _copy_episodes(dest, shards, res, carried, on_episode)
             _carry_table(dest, carried, shards)
         except BaseException:
             dest.rollback(before)
             raise
         op.summary.update({k: v for k, v in res.as_dict().items()
                            if k in ("episodes_in", "added", "steps_added", "duplicates")})
+
+
+def _copy_episodes(dest: Any, shards: list[tuple[str, Any, int]], res: MergeResult,
+                   carried: dict[int, tuple[dict[str, str], int, int, dict[str, float], bool]],
+                   on_episode: Callable[[], None] | None) -> None:
+    """Append every shard's episodes to ``dest`` in order, noting what each one carries."""
+    for label, st, n in shards:
+        for rec in st.episodes()[:n]:
+            res.episodes_in += 1
+            ep = read_whole(st, rec)
+            got = dest.append_episode(ep)
+            if got.duplicate:
+                res.duplicates.append({"source": f"{label}: episode {rec.id} ({rec.source_uri}:{rec.source_key})",
+                                       "existing_id": got.duplicate_of})
+                dest_id, new = int(got.duplicate_of), False
+            else:
+                dest_id, new = int(got.id), True
+                res.added.append(dest_id)
+                res.steps_added += ep.length
+            if dest_id not in carried or (new and not carried[dest_id][4]):
+                carried[dest_id] = (dict(rec.splits), rec.trim_head, rec.trim_tail, dict(rec.scores), new)
+            if on_episode:
+                on_episode()
 
 
 def _carry_table(dest: Any, carried: dict[int, tuple[dict[str, str], int, int, dict[str, float], bool]],
