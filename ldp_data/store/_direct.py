@@ -207,18 +207,17 @@ class _Layout:
         return np.frombuffer(raw, dtype=self.dtype).reshape((self.rows_per_chunk, *self.row_shape))
 
     def decode_many(self, pieces: list[memoryview]) -> list[np.ndarray]:
-        """``decode`` of each compressed chunk, in one call into zstd (outside the GIL): a
-        window's or a batch's chunks of one file cost one call instead of one each."""
+        """``decode`` of each compressed chunk (each zstd call outside the GIL). One call per
+        chunk: zstd's ``multi_decompress_to_buffer`` over a window's chunks measured 10-25 %
+        slower here (84x84 frames, 9 a window), its result buffers costing more than the calls."""
         if self._dctx is None:
             return [self.decode(p) for p in pieces]
-        sizes = np.full(len(pieces), self.chunk_nbytes, dtype=np.uint64)
-        res = self._dctx.multi_decompress_to_buffer(pieces, decompressed_sizes=sizes.tobytes(), threads=0)
         shape = (self.rows_per_chunk, *self.row_shape)
-        out = []
-        for k in range(len(pieces)):
-            raw = memoryview(res[k])
-            if raw.nbytes != self.chunk_nbytes:
-                raise ValueError(f"{self.dir}: a chunk decodes to {raw.nbytes} bytes, not {self.chunk_nbytes}")
+        dctx, nbytes, out = self._dctx, self.chunk_nbytes, []
+        for p in pieces:
+            raw = dctx.decompress(p, max_output_size=nbytes)
+            if len(raw) != nbytes:
+                raise ValueError(f"{self.dir}: a chunk decodes to {len(raw)} bytes, not {nbytes}")
             out.append(np.frombuffer(raw, dtype=self.dtype).reshape(shape))
         return out
 

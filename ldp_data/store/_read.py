@@ -20,8 +20,8 @@ over ``LDP_DATA_READ_THREADS`` threads (default: the CPU count, between 2 and 4)
 fewer than :data:`PARALLEL_MIN` chunks (a window: fewer than :data:`SPAN_PARALLEL_BYTES`
 compressed bytes) decodes them in the calling thread. A window of a
 one-frame-per-chunk array (the default image layout) is planned per shard file, not per chunk:
-its frames lie back to back in the file, so each thread's share of them is one ``pread`` and one
-zstd call (``multi_decompress_to_buffer``); shards laid out otherwise go the general way.
+its frames lie back to back in the file, so each thread's share of them is one ``pread`` and
+a zstd call per frame; shards laid out otherwise go the general way.
 """
 
 from __future__ import annotations
@@ -56,11 +56,17 @@ def lowdim_budget() -> int:
     return int(float(os.environ.get("LDP_DATA_LOWDIM_CACHE_MB", "512")) * 2**20)
 
 
+_THREADS: tuple[str | None, int] | None = None  # (LDP_DATA_READ_THREADS as last seen, threads)
+
+
 def read_threads() -> int:
+    """Decode threads: ``LDP_DATA_READ_THREADS``, else 2-4 by the CPU count (asked once: it cost
+    ~15 us, a tenth of a one-camera window's read)."""
+    global _THREADS
     env = os.environ.get("LDP_DATA_READ_THREADS")
-    if env:
-        return max(1, int(env))
-    return max(2, min(4, os.cpu_count() or 1))
+    if _THREADS is None or _THREADS[0] != env:
+        _THREADS = (env, max(1, int(env)) if env else max(2, min(4, os.cpu_count() or 1)))
+    return _THREADS[1]
 
 
 _POOL: tuple[int, ThreadPoolExecutor] | None = None
