@@ -39,11 +39,11 @@ QUEUE_DEPTH = 2
 Task = tuple[int, list[int] | None]  # (source number, episode positions or None for all)
 
 
-def plan_tasks(n_episodes: Sequence[int], random_access: Sequence[bool], workers: int) -> list[Task]:
-    """Tasks in source order: per episode where the source reads by position (and there are
-    workers to share them), else per source."""
+def plan_tasks(sources: Sequence[tuple[int, bool]], workers: int) -> list[Task]:
+    """Tasks in source order from each source's ``(episodes, random_access)``: per episode where
+    the source reads by position (and there are workers to share them), else per source."""
     tasks: list[Task] = []
-    for s, (n, ra) in enumerate(zip(n_episodes, random_access, strict=True)):
+    for s, (n, ra) in enumerate(sources):
         if ra and workers > 1:
             tasks.extend((s, [i]) for i in range(n))
         else:

@@ -219,34 +219,29 @@ def ingest_sources(
     if workers < 0:
         raise ConfigError(f"--workers: must be 0 or more, got {workers}")
     summary = IngestSummary()
-    early = None
-    planned: list[tuple[int, bool]] = []
+    early = planned = None
     if workers >= 2:  # worker processes take a while to start: they start while the files are checked
+        planned = []
         for make in sources:
             with make() as src:
                 planned.append((len(src.episode_keys()), src.random_access))
-        tasks = plan_tasks([n for n, _ in planned], [ra for _, ra in planned], workers)
-        early = prepared_episodes(list(sources), tasks, workers, store.frame_encodings)
+        early = prepared_episodes(list(sources), plan_tasks(planned, workers), workers, store.frame_encodings)
     with contextlib.closing(early) if early is not None else contextlib.nullcontext():  # stops the workers
-        counts: list[int] = []
-        seekable: list[bool] = []
-        for make in sources:  # validation pass: nothing is written until every file checks out
+        checked: list[tuple[int, bool]] = []
+        for i, make in enumerate(sources):  # validation pass: nothing is written until every file checks out
             with make() as src:
                 src.validate()
-                counts.append(len(src.episode_keys()))
-                seekable.append(src.random_access)
+                checked.append((len(src.episode_keys()), src.random_access))
                 for w in src.warnings:
                     summary.warn(w)
-        if early is not None and planned != list(zip(counts, seekable, strict=True)):
-            i = next(i for i, p in enumerate(planned) if p != (counts[i], seekable[i]))
-            with sources[i]() as src:
-                raise SourceError(str(getattr(src, "path", f"source {i + 1}")),
-                                  "changed while it was being checked (its episodes differ between two reads)")
+                if planned is not None and checked[i] != planned[i]:
+                    raise SourceError(str(getattr(src, "path", f"source {i + 1}")),
+                                      "changed while it was being checked (its episodes differ between two reads)")
         if on_total:
-            on_total(sum(counts))
-        return _append_all(store, command, args, summary, on_episode,
-                           early or prepared_episodes(list(sources), plan_tasks(counts, seekable, workers),
-                                                      workers, store.frame_encodings))
+            on_total(sum(n for n, _ in checked))
+        if early is None:
+            early = prepared_episodes(list(sources), plan_tasks(checked, workers), workers, store.frame_encodings)
+        return _append_all(store, command, args, summary, on_episode, early)
 
 
 def _append_all(store: Store, command: str, args: dict[str, Any], summary: IngestSummary,

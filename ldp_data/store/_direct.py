@@ -18,9 +18,9 @@ place of ``zstd`` the same way. Only local stores whose arrays have exactly thes
 from __future__ import annotations
 
 import os
-import threading
 from collections import OrderedDict
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +33,6 @@ from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
 EMPTY = np.uint64(2**64 - 1)
 ENCODE_THREADS = max(1, min(os.cpu_count() or 1, 8))  # chunks of one append compressed at once
 ENCODE_BATCH = 64  # chunks planned, compressed together, then placed (bounds the encoded bytes held)
-_ENCODERS = threading.local()  # per thread: FrameEncoding -> its zstd compressor
 
 
 def _bytes_ok(codec: object) -> bool:
@@ -83,24 +82,20 @@ class FrameEncoding:
     dictionary: bytes | None = None  # ldp_data.zstd_dict: its dictionary and how zstd reads it
     dict_type: str = "raw"
 
-    def _compressor(self) -> zstandard.ZstdCompressor | None:
+    @cached_property
+    def _dict_codec(self) -> Any:
+        from ldp_data.store.zstd_dict import ZstdDictCodec
+
+        return ZstdDictCodec(level=self.level or 3, dictionary=self.dictionary or b"", dict_type=self.dict_type)
+
+    def _context(self, kind: str) -> Any:
+        """This thread's zstd compressor (``"c"``) or decompressor (``"d"``); None: rows stored raw.
+        A dictionary's contexts are the codec's own per-thread ones (making one digests it)."""
         if self.level is None:
             return None
-        mine = getattr(_ENCODERS, "contexts", None)
-        if mine is None:
-            mine = _ENCODERS.contexts = {}
-        cctx = mine.get(self)
-        if cctx is None:
-            if len(mine) > 16:
-                mine.clear()
-            if self.dictionary is not None:
-                from ldp_data.store.zstd_dict import ZstdDictCodec
-
-                cctx = ZstdDictCodec(level=self.level, dictionary=self.dictionary, dict_type=self.dict_type).compressor()
-            else:
-                cctx = zstandard.ZstdCompressor(level=self.level)
-            mine[self] = cctx
-        return cctx
+        if self.dictionary is not None:
+            return self._dict_codec.context(kind)
+        return zstandard.ZstdCompressor(level=self.level) if kind == "c" else zstandard.ZstdDecompressor()
 
     def fits(self, arr: np.ndarray) -> bool:
         """Whether ``arr`` (T, *row) has exactly this dtype and row shape (else the writer casts or
@@ -108,7 +103,7 @@ class FrameEncoding:
         return arr.dtype == np.dtype(self.dtype) and tuple(arr.shape[1:]) == self.row_shape
 
     def encode(self, arr: np.ndarray) -> EncodedRows:
-        cctx = self._compressor()
+        cctx = self._context("c")
         raw = np.ascontiguousarray(arr)
         if cctx is None:
             return EncodedRows(self, tuple(r.tobytes() for r in raw))
@@ -133,12 +128,7 @@ class EncodedRows:
     def decode(self) -> np.ndarray:
         """The raw rows again (for a writer that cannot place the bytes as they are)."""
         enc = self.encoding
-        if enc.dictionary is not None:
-            from ldp_data.store.zstd_dict import ZstdDictCodec
-
-            dctx: Any = ZstdDictCodec(level=enc.level or 3, dictionary=enc.dictionary, dict_type=enc.dict_type).decompressor()
-        else:
-            dctx = zstandard.ZstdDecompressor() if enc.level is not None else None
+        dctx = enc._context("d")
         nbytes = int(np.prod(enc.row_shape, dtype=np.int64)) * self.dtype.itemsize
         raw = b"".join(dctx.decompress(c, max_output_size=nbytes) if dctx is not None else c for c in self.chunks)
         return np.frombuffer(raw, dtype=self.dtype).reshape(self.shape).copy()

@@ -597,7 +597,7 @@ class Collection:
     def add_stream_spec(self, name: str, spec: StreamSpec) -> None:
         raise self._read_only("register streams")
 
-    def grouped_commits(self, every_s: float = 0.5, max_episodes: int = 64) -> contextlib.AbstractContextManager[None]:
+    def grouped_commits(self, *args: Any, **kwargs: Any) -> contextlib.AbstractContextManager[None]:
         raise self._read_only("take new episodes")
 
     def frame_encodings(self) -> dict[str, Any]:

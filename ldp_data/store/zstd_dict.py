@@ -88,8 +88,8 @@ class ZstdDictCodec(BytesBytesCodec):
     def zstd_dict(self) -> zstandard.ZstdCompressionDict:
         return zstandard.ZstdCompressionDict(self.dictionary, dict_type=_DICT_TYPES[self.dict_type])
 
-    def _mine(self, kind: str) -> Any:
-        """This thread's compressor or decompressor (zstd contexts are not thread-safe; making
+    def context(self, kind: str) -> Any:
+        """This thread's compressor (``"c"``) or decompressor (``"d"``) (zstd contexts are not thread-safe; making
         one digests the dictionary, so each thread keeps its own)."""
         mine = getattr(_LOCAL, "contexts", None)
         if mine is None:
@@ -110,14 +110,14 @@ class ZstdDictCodec(BytesBytesCodec):
 
     async def _decode_single(self, chunk_bytes: Buffer, chunk_spec: ArraySpec) -> Buffer:
         def run() -> Buffer:
-            raw = self._mine("d").decompress(chunk_bytes.as_numpy_array().tobytes())
+            raw = self.context("d").decompress(chunk_bytes.as_numpy_array().tobytes())
             return chunk_spec.prototype.buffer.from_bytes(raw)
 
         return await asyncio.to_thread(run)
 
     async def _encode_single(self, chunk_bytes: Buffer, chunk_spec: ArraySpec) -> Buffer | None:
         def run() -> Buffer:
-            return chunk_spec.prototype.buffer.from_bytes(self._mine("c").compress(chunk_bytes.as_numpy_array().tobytes()))
+            return chunk_spec.prototype.buffer.from_bytes(self.context("c").compress(chunk_bytes.as_numpy_array().tobytes()))
 
         return await asyncio.to_thread(run)
 
