@@ -233,3 +233,37 @@ def test_a_file_that_changes_between_the_plan_and_the_check_is_refused(files: li
     with pytest.raises(SourceError, match=r"a\.hdf5: changed while it was being checked"):
         _ingest(files, tmp_path / "s.zarr", 2, fpc=1)
     assert not (tmp_path / "s.zarr").exists()  # a failed first ingest leaves nothing
+
+
+def test_a_worker_starts_without_zarr_or_the_store() -> None:
+    """What a worker process imports (the source, ``_prepare``, ``_parallel``) leaves zarr and the
+    store out: ~0.4 s of CPU less before each ingest's first episode. Worker processes come from
+    a fork server that has imported them once."""
+    import subprocess
+    import sys
+
+    code = ("import sys, ldp_data.sources.robomimic, ldp_data.store._prepare, ldp_data.sources._parallel as p, ldp_data.tasks\n"
+            "bad = sorted(m for m in sys.modules if m == 'zarr' or m.startswith(('zarr.', 'ldp_data.store.store', 'ldp_data.models')))\n"
+            "print(bad)\n"
+            "import functools\n"
+            "from ldp_data.sources.robomimic import RobomimicSource\n"
+            "ctx = p._context([functools.partial(RobomimicSource, 'x.hdf5')])\n"
+            "print(ctx.get_start_method())\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out[0] == "[]", out
+    import multiprocessing as mp
+
+    assert out[1] == ("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
+
+
+def test_gzip_frames_are_inflated_by_zlib_ng() -> None:
+    """The ingest's inflate is zlib-ng's (a dependency: ~2x zlib on 84x84 renders), and it gives
+    zlib's bytes."""
+    import zlib
+
+    from ldp_data.sources import robomimic
+
+    assert robomimic._inflate.__module__.startswith("zlib_ng"), robomimic._inflate
+    data = np.random.default_rng(0).integers(0, 8, 100_000, dtype=np.uint8).tobytes()
+    for level in (1, 4, 9):
+        assert robomimic._inflate(zlib.compress(data, level)) == data

@@ -14,7 +14,8 @@ the files' size.
 
 ``workers=0`` reads inline (no threads); ``1`` reads on one thread of this process (h5py
 holds the GIL, hashing and zstd do not, so that alone overlaps reading with compressing);
-``N >= 2`` reads on N processes (spawned: nothing of the writer's state is inherited).
+``N >= 2`` reads on N processes (forked from a fork server, or spawned: nothing of the writer's
+state is inherited).
 """
 
 from __future__ import annotations
@@ -32,8 +33,8 @@ from ldp_data.errors import ConfigError
 
 if TYPE_CHECKING:
     from ldp_data.sources.base import EpisodeSource
-    from ldp_data.store._direct import FrameEncoding
-    from ldp_data.store.store import PreparedEpisode
+    from ldp_data.store._frames import FrameEncoding
+    from ldp_data.store._prepare import PreparedEpisode
 
 QUEUE_DEPTH = 2
 Task = tuple[int, list[int] | None]  # (source number, episode positions or None for all)
@@ -84,7 +85,7 @@ def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[T
     """Run ``tasks`` in order; put ``("ep", PreparedEpisode)`` items, then ``("end", warnings)``
     per task; on an error ``("error", packed)`` and return. ``encodings()``: the writer's frame
     encodings as last heard, to compress with (:func:`~ldp_data.store.store.prepare_episode`)."""
-    from ldp_data.store.store import prepare_episode
+    from ldp_data.store._prepare import prepare_episode
 
     def put(item: Any) -> bool:
         while not stop.is_set():
@@ -129,6 +130,27 @@ class _Heard:
         return self.latest
 
 
+def _context(factories: Sequence[Callable[[], EpisodeSource]]) -> Any:
+    """Where worker processes come from: a fork server where the platform has one, else spawn.
+
+    A spawned worker imports this package afresh (~0.7 s of CPU each: zarr, pydantic, h5py),
+    the same import on both cores at once while the writer checks the files. The fork server is
+    one process that imports it (and the caller's main module) once; each worker is then forked
+    from it, a few milliseconds. Like spawn, it never forks the writer itself, whose threads
+    (zarr's I/O loop, the decode pool) a fork would copy mid-step. Its preload takes effect when
+    the server starts, on the first ingest of this process; later ones reuse that server."""
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    modules = ["__main__", "ldp_data.store._prepare", "ldp_data.tasks", __name__]
+    for f in factories:
+        mod = getattr(getattr(f, "func", f), "__module__", None)
+        if isinstance(mod, str) and mod not in modules:
+            modules.append(mod)
+    ctx.set_forkserver_preload(modules)
+    return ctx
+
+
 def _process_main(factories: bytes, tasks: list[Task], out: Any, stop: Any, inbox: Any = None,
                   first: dict[str, FrameEncoding] | None = None) -> None:
     _produce(pickle.loads(factories), tasks, out, stop, _Heard(inbox, first or {}) if inbox is not None else None)
@@ -160,7 +182,7 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
           encodings: Callable[[], dict[str, FrameEncoding]] | None,
           ) -> Generator[tuple[int, PreparedEpisode | None, list[str]], None, None]:
     """:func:`prepared_episodes`' generator: its first item (``None``-filled) marks the workers started."""
-    from ldp_data.store.store import prepare_episode
+    from ldp_data.store._prepare import prepare_episode
 
     if workers == 0:
         yield -1, None, []
@@ -187,7 +209,7 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
         except Exception as exc:  # noqa: BLE001
             raise ConfigError(f"--workers {workers}: the sources cannot be handed to worker processes "
                               f"({type(exc).__name__}: {exc}); use --workers 1") from None
-        ctx = mp.get_context("spawn")
+        ctx = _context(factories)
         stop = ctx.Event()
         queues = [ctx.Queue(maxsize=QUEUE_DEPTH) for _ in range(n)]
         inboxes = [ctx.Queue() for _ in range(n)] if encodings is not None else [None] * n

@@ -21,10 +21,10 @@ from PIL import Image
 
 from ldp_data.episode import Episode
 from ldp_data.errors import ConfigError, SourceError
-from ldp_data.store import Store
 
 if TYPE_CHECKING:
-    from ldp_data.store.store import PreparedEpisode
+    from ldp_data.store import Store
+    from ldp_data.store._prepare import PreparedEpisode
 
 RESIZE_FILTER = "area (PIL BOX) when shrinking, bicubic when enlarging"
 

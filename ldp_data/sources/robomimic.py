@@ -30,7 +30,7 @@ from ldp_data.sources.base import (
     resize_images,
     stored_fraction_problem,
 )
-from ldp_data.store._read import decode_pool, read_threads
+from ldp_data.store._pool import decode_pool, read_threads
 
 Optimality = Literal["optimal", "suboptimal", "unknown", "from-success"]
 QUALITY_KEYS = ("better", "okay", "worse")
@@ -457,12 +457,20 @@ def _ldp_export_attrs(attrs: Any) -> dict[str, Any]:
 
 
 # -- reading gzip-chunked image datasets on both cores ----------------------------------------------
+try:  # a dependency; plain zlib (slower, same bytes) where its wheel is missing
+    from zlib_ng.zlib_ng import decompress as _inflate
+    from zlib_ng.zlib_ng import error as _InflateError
+except ImportError:  # pragma: no cover - zlib-ng is installed with the package
+    _inflate = zlib.decompress
+    _InflateError = zlib.error
 _INFLATE_MIN_BYTES = 1 << 20  # smaller datasets: h5py's own read is as fast
 def read_dataset(ds: h5py.Dataset) -> np.ndarray:
     """``ds[()]``, for a large gzip-only dataset chunked along its first axis read as raw chunks
-    (``read_direct_chunk``) and inflated with zlib on a few threads: h5py inflates while holding
-    the GIL, one chunk after another, which is most of an image ingest's reading time (robomimic's
-    image files and rollouts are gzip-chunked frame by frame). Anything else — other filters,
+    (``read_direct_chunk``) and inflated with zlib-ng (:data:`_inflate`) on a few threads: h5py
+    inflates with zlib while holding the GIL, one chunk after another, which is most of an image
+    ingest's reading time (robomimic's image files and rollouts are gzip-chunked frame by frame).
+    zlib-ng inflates the same bytes to the same frames about twice as fast as zlib (84×84 renders:
+    ~41 against ~78 µs a frame). Anything else — other filters,
     chunks split along other axes, missing chunks — is read by h5py as usual; the values are the
     same either way."""
     chunks = ds.chunks
@@ -486,7 +494,7 @@ def read_dataset(ds: h5py.Dataset) -> np.ndarray:
 
     def inflate(lo: int, hi: int) -> None:
         for k in range(lo, hi):
-            out = zlib.decompress(raw[k][1])
+            out = _inflate(raw[k][1])
             if len(out) != per_chunk:
                 raise ValueError(f"chunk inflates to {len(out)} bytes, not {per_chunk}")
             view[k * per_chunk : (k + 1) * per_chunk] = out
@@ -503,6 +511,6 @@ def read_dataset(ds: h5py.Dataset) -> np.ndarray:
             errors = [e for f in futures if (e := f.exception()) is not None]
         if errors:
             raise errors[0]
-    except (zlib.error, ValueError):
+    except (zlib.error, _InflateError, ValueError):
         return ds[()]  # not what the filter pipeline says: let h5py read (and report) it
     return np.frombuffer(buf, dtype=ds.dtype).reshape(-1, *ds.shape[1:])[:n]

@@ -19,16 +19,15 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
-from dataclasses import dataclass
-from functools import cached_property
 from pathlib import Path
-from typing import Any
 
 import google_crc32c
 import numpy as np
 import zarr
 import zstandard
 from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
+
+from ldp_data.store._frames import EncodedRows, FrameEncoding
 
 EMPTY = np.uint64(2**64 - 1)
 ENCODE_THREADS = max(1, min(os.cpu_count() or 1, 8))  # chunks of one append compressed at once
@@ -66,72 +65,6 @@ def _chain_ok(codecs: list[object]) -> bool:
     if len(codecs) == 2:
         return _bytes_ok(codecs[0]) and _zstd_ok(codecs[1])
     return len(codecs) == 1 and _bytes_ok(codecs[0])
-
-
-@dataclass(frozen=True)
-class FrameEncoding:
-    """How an array whose chunks hold one row each compresses a row, in a form that pickles.
-
-    A one-row chunk does not depend on where it lands, so an ingest worker given this makes the
-    very bytes the array's appender would (:meth:`encode`), and the writer only places them
-    (:meth:`DirectAppender.append` of :class:`EncodedRows`). ``level`` None: rows stored raw."""
-
-    dtype: str
-    row_shape: tuple[int, ...]
-    level: int | None
-    dictionary: bytes | None = None  # ldp_data.zstd_dict: its dictionary and how zstd reads it
-    dict_type: str = "raw"
-
-    @cached_property
-    def _dict_codec(self) -> Any:
-        from ldp_data.store.zstd_dict import ZstdDictCodec
-
-        return ZstdDictCodec(level=self.level or 3, dictionary=self.dictionary or b"", dict_type=self.dict_type)
-
-    def _context(self, kind: str) -> Any:
-        """This thread's zstd compressor (``"c"``) or decompressor (``"d"``); None: rows stored raw.
-        A dictionary's contexts are the codec's own per-thread ones (making one digests it)."""
-        if self.level is None:
-            return None
-        if self.dictionary is not None:
-            return self._dict_codec.context(kind)
-        return zstandard.ZstdCompressor(level=self.level) if kind == "c" else zstandard.ZstdDecompressor()
-
-    def fits(self, arr: np.ndarray) -> bool:
-        """Whether ``arr`` (T, *row) has exactly this dtype and row shape (else the writer casts or
-        refuses it, which it must see raw to do)."""
-        return arr.dtype == np.dtype(self.dtype) and tuple(arr.shape[1:]) == self.row_shape
-
-    def encode(self, arr: np.ndarray) -> EncodedRows:
-        cctx = self._context("c")
-        raw = np.ascontiguousarray(arr)
-        if cctx is None:
-            return EncodedRows(self, tuple(r.tobytes() for r in raw))
-        return EncodedRows(self, tuple(cctx.compress(r.data) for r in raw))
-
-
-@dataclass(frozen=True)
-class EncodedRows:
-    """A stream's rows of one episode, each already compressed as its own chunk."""
-
-    encoding: FrameEncoding
-    chunks: tuple[bytes, ...]
-
-    @property
-    def shape(self) -> tuple[int, ...]:
-        return (len(self.chunks), *self.encoding.row_shape)
-
-    @property
-    def dtype(self) -> np.dtype:
-        return np.dtype(self.encoding.dtype)
-
-    def decode(self) -> np.ndarray:
-        """The raw rows again (for a writer that cannot place the bytes as they are)."""
-        enc = self.encoding
-        dctx = enc._context("d")
-        nbytes = int(np.prod(enc.row_shape, dtype=np.int64)) * self.dtype.itemsize
-        raw = b"".join(dctx.decompress(c, max_output_size=nbytes) if dctx is not None else c for c in self.chunks)
-        return np.frombuffer(raw, dtype=self.dtype).reshape(self.shape).copy()
 
 
 class _Layout:

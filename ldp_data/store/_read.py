@@ -30,7 +30,6 @@ import copy
 import os
 import threading
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -38,6 +37,7 @@ import numpy as np
 
 from ldp_data.errors import StoreError
 from ldp_data.store._direct import EMPTY, DirectReader
+from ldp_data.store._pool import decode_pool, read_threads
 
 if TYPE_CHECKING:
     from ldp_data.store.store import Store
@@ -56,30 +56,7 @@ def lowdim_budget() -> int:
     return int(float(os.environ.get("LDP_DATA_LOWDIM_CACHE_MB", "512")) * 2**20)
 
 
-_THREADS: tuple[str | None, int] | None = None  # (LDP_DATA_READ_THREADS as last seen, threads)
-
-
-def read_threads() -> int:
-    """Decode threads: ``LDP_DATA_READ_THREADS``, else 2-4 by the CPU count (asked once: it cost
-    ~15 us, a tenth of a one-camera window's read)."""
-    global _THREADS
-    env = os.environ.get("LDP_DATA_READ_THREADS")
-    if _THREADS is None or _THREADS[0] != env:
-        _THREADS = (env, max(1, int(env)) if env else max(2, min(4, os.cpu_count() or 1)))
-    return _THREADS[1]
-
-
-_POOL: tuple[int, ThreadPoolExecutor] | None = None
 _LOCAL = threading.local()
-
-
-def decode_pool() -> ThreadPoolExecutor:
-    """The process's pool for GIL-free decoding — the store's chunk reads, a source's inflating —
-    (a new one after a fork: a parent's threads do not exist there)."""
-    global _POOL
-    if _POOL is None or _POOL[0] != os.getpid():
-        _POOL = (os.getpid(), ThreadPoolExecutor(max_workers=read_threads(), thread_name_prefix="ldp-read"))
-    return _POOL[1]
 
 
 def _layout_for(lay: Any) -> Any:

@@ -30,7 +30,7 @@ import traceback
 import uuid
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +62,7 @@ from ldp_data.store import _read
 from ldp_data.store._direct import DirectAppender, DirectReader, EncodedRows, FrameEncoding, supported
 from ldp_data.store._extra import SCORE_PREFIX, column_attrs, drop_column, is_extra, write_column
 from ldp_data.store._lock import WriterLock
+from ldp_data.store._prepare import PreparedEpisode, prepare_episode
 from ldp_data.store._table import FLUSH_EVERY, Table, create_columns
 from ldp_data.store._text import TextColumn, create_text_column
 from ldp_data.store.query import Query, as_query
@@ -930,52 +931,6 @@ class _Group:
     durable: StoreInfo
     pending: int
     since: float
-
-
-@dataclass(frozen=True)
-class PreparedEpisode:
-    """An episode checked and hashed, ready for :meth:`Store.append_episode`; streams in
-    ``encoded`` are no longer in ``episode.streams`` but compressed, one chunk per row."""
-
-    episode: Episode
-    digest: str
-    encoded: dict[str, EncodedRows] = field(default_factory=dict)
-
-
-def prepare_episode(ep: Episode, encodings: dict[str, FrameEncoding] | None = None) -> PreparedEpisode:
-    """What :meth:`Store.append_episode` does before it touches the store — canonical task name,
-    zero-width streams dropped, :meth:`Episode.validate`, the content hash — so an ingest worker
-    can do it beside the writer. Raises what ``append_episode`` would.
-
-    ``encodings`` (:meth:`Store.frame_encodings`, the writer's) also moves the compression of
-    those streams here: a worker hands over finished chunks, smaller to pass than the frames,
-    and the writer only places them. A stream whose dtype or row shape differs stays raw (the
-    writer then casts or refuses it as it would), as do all of an episode with nothing else."""
-    ep = _with_canonical_task(ep.without_empty_streams())
-    ep.validate()
-    digest = ep.content_hash()
-    if not encodings:
-        return PreparedEpisode(ep, digest)
-    todo = [k for k, enc in encodings.items() if k in ep.streams and enc.fits(ep.streams[k])]
-    if not todo or len(todo) == len(ep.streams):  # the episode's length lives in a stream left raw
-        return PreparedEpisode(ep, digest)
-    import dataclasses
-
-    encoded = {k: encodings[k].encode(ep.streams[k]) for k in todo}
-    rest = dataclasses.replace(ep, streams={k: v for k, v in ep.streams.items() if k not in encoded})
-    return PreparedEpisode(rest, digest, encoded)
-
-
-def _with_canonical_task(ep: Episode) -> Episode:
-    """The episode under its task's canonical name; the source's spelling kept in ``source_task``."""
-    from ldp_data.tasks import canonical_task
-
-    name = canonical_task(ep.task)
-    if name == ep.task:
-        return ep
-    import dataclasses
-
-    return dataclasses.replace(ep, task=name, attrs={**ep.attrs, "source_task": ep.task})
 
 
 def _remove_abandoned_builds(p: Path) -> None:

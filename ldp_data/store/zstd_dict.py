@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import asyncio
 import base64
-import hashlib
-import threading
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -39,6 +37,8 @@ import zstandard
 from zarr.abc.codec import BytesBytesCodec
 from zarr.core.common import parse_named_configuration
 from zarr.registry import register_codec
+
+from ldp_data.store._frames import DICT_TYPES, dict_context, dict_key
 
 if TYPE_CHECKING:
     from zarr.core.array_spec import ArraySpec
@@ -49,8 +49,7 @@ DICT_BYTES = 112_640  # about this many bytes of frames (zstd's default dictiona
 DICT_FRAMES = 8  # ... in at most this many frames, and at least one whole frame
 MIN_GAIN = 0.10  # a stream keeps its dictionary only if it makes chunks at least this much smaller
 TRIAL_FRAMES = 32  # first-episode frames (not in the dictionary) that decide it
-_DICT_TYPES = {"auto": zstandard.DICT_TYPE_AUTO, "raw": zstandard.DICT_TYPE_RAWCONTENT}
-_LOCAL = threading.local()  # per thread: (kind, codec key) -> zstd context
+_DICT_TYPES = DICT_TYPES
 
 
 @dataclass(frozen=True)
@@ -71,8 +70,7 @@ class ZstdDictCodec(BytesBytesCodec):
         object.__setattr__(self, "level", int(level))
         object.__setattr__(self, "dictionary", bytes(dictionary))
         object.__setattr__(self, "dict_type", dict_type)
-        key = (self.level, dict_type, hashlib.blake2b(self.dictionary, digest_size=16).digest())
-        object.__setattr__(self, "_key", key)  # names this codec's contexts in _LOCAL
+        object.__setattr__(self, "_key", dict_key(self.level, dict_type, self.dictionary))  # names its contexts
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ZstdDictCodec:
@@ -90,17 +88,8 @@ class ZstdDictCodec(BytesBytesCodec):
 
     def context(self, kind: str) -> Any:
         """This thread's compressor (``"c"``) or decompressor (``"d"``) (zstd contexts are not thread-safe; making
-        one digests the dictionary, so each thread keeps its own)."""
-        mine = getattr(_LOCAL, "contexts", None)
-        if mine is None:
-            mine = _LOCAL.contexts = {}
-        key = (kind, self._key)  # type: ignore[attr-defined]
-        ctx = mine.get(key)
-        if ctx is None:
-            if len(mine) > 64:
-                mine.clear()
-            ctx = mine[key] = self.compressor() if kind == "c" else self.decompressor()
-        return ctx
+        one digests the dictionary, so each thread keeps its own: :func:`~ldp_data.store._frames.dict_context`)."""
+        return dict_context(kind, self._key, self.dictionary)  # type: ignore[attr-defined]
 
     def compressor(self) -> zstandard.ZstdCompressor:
         return zstandard.ZstdCompressor(level=self.level, dict_data=self.zstd_dict())

@@ -1,0 +1,56 @@
+"""What :meth:`Store.append_episode <ldp_data.store.store.Store.append_episode>` does to an
+episode before it touches the store, where an ingest worker can do it: canonical task name,
+checks, content hash, and optionally the frames' compression.
+
+Kept apart from the store (no zarr, no store records) so a worker process starts quickly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from ldp_data.episode import Episode
+from ldp_data.store._frames import EncodedRows, FrameEncoding
+
+
+@dataclass(frozen=True)
+class PreparedEpisode:
+    """An episode checked and hashed, ready for :meth:`Store.append_episode`; streams in
+    ``encoded`` are no longer in ``episode.streams`` but compressed, one chunk per row."""
+
+    episode: Episode
+    digest: str
+    encoded: dict[str, EncodedRows] = field(default_factory=dict)
+
+
+def prepare_episode(ep: Episode, encodings: dict[str, FrameEncoding] | None = None) -> PreparedEpisode:
+    """What :meth:`Store.append_episode` does before it touches the store — canonical task name,
+    zero-width streams dropped, :meth:`Episode.validate`, the content hash — so an ingest worker
+    can do it beside the writer. Raises what ``append_episode`` would.
+
+    ``encodings`` (:meth:`Store.frame_encodings`, the writer's) also moves the compression of
+    those streams here: a worker hands over finished chunks, smaller to pass than the frames,
+    and the writer only places them. A stream whose dtype or row shape differs stays raw (the
+    writer then casts or refuses it as it would), as do all of an episode with nothing else."""
+    ep = _with_canonical_task(ep.without_empty_streams())
+    ep.validate()
+    digest = ep.content_hash()
+    if not encodings:
+        return PreparedEpisode(ep, digest)
+    todo = [k for k, enc in encodings.items() if k in ep.streams and enc.fits(ep.streams[k])]
+    if not todo or len(todo) == len(ep.streams):  # the episode's length lives in a stream left raw
+        return PreparedEpisode(ep, digest)
+    encoded = {k: encodings[k].encode(ep.streams[k]) for k in todo}
+    rest = dataclasses.replace(ep, streams={k: v for k, v in ep.streams.items() if k not in encoded})
+    return PreparedEpisode(rest, digest, encoded)
+
+
+def _with_canonical_task(ep: Episode) -> Episode:
+    """The episode under its task's canonical name; the source's spelling kept in ``source_task``."""
+    from ldp_data.tasks import canonical_task
+
+    name = canonical_task(ep.task)
+    if name == ep.task:
+        return ep
+    return dataclasses.replace(ep, task=name, attrs={**ep.attrs, "source_task": ep.task})
