@@ -139,8 +139,8 @@ def test_workers_hand_over_compressed_frames(files: list[Path], tmp_path: Path, 
     the store already has, and the writer places their chunks as they are (the reader thread of
     ``workers=1`` leaves compressing to the writer). The chunk files are byte for byte those of a
     serial ingest, and frames read back equal the source's: into a new store (where the first
-    episodes come raw, being read before the streams exist) and into one that has the streams
-    (where every episode comes compressed)."""
+    episode comes raw: it makes the streams) and into one that has the streams (where every
+    episode comes compressed)."""
     from ldp_data.store import _direct
 
     placed: list[int] = []
@@ -157,8 +157,12 @@ def test_workers_hand_over_compressed_frames(files: list[Path], tmp_path: Path, 
         _ingest_more(files[1:], tmp_path / name, w)
         if w == 0:
             assert placed == []
-    if workers == 3:  # b: 3 episodes of 8 steps and a final observation, both cameras
-        assert placed[first:] == [9] * 6
+    if workers == 3:
+        # a, into a new store: only its first episode comes raw (it makes the streams); the other
+        # workers wait for the writer's first word before compressing theirs (12, 9, 3, 10 steps
+        # and a final observation, both cameras)
+        assert placed[:first] == [13, 13, 10, 10, 4, 4, 11, 11]
+        assert placed[first:] == [9] * 6  # b: 3 episodes of 8 steps and a final observation
     else:
         assert placed == []
     want = _chunk_files(tmp_path / "serial.zarr")
@@ -267,3 +271,18 @@ def test_gzip_frames_are_inflated_by_zlib_ng() -> None:
     data = np.random.default_rng(0).integers(0, 8, 100_000, dtype=np.uint8).tobytes()
     for level in (1, 4, 9):
         assert robomimic._inflate(zlib.compress(data, level)) == data
+
+
+def test_workers_on_a_new_store_without_image_streams(files: list[Path], tmp_path: Path) -> None:
+    """Workers on a new store wait for the writer's first word before compressing; with no
+    image streams that word is an empty set of encodings, and the ingest goes on (the same
+    store as a serial one), instead of waiting for encodings that never come."""
+    opts = RobomimicOptions(obs_keys=["object", "robot0_eef_pos"])
+    stores = {}
+    for w in (0, 3):
+        factories = iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=opts))
+        with Store.create(tmp_path / f"w{w}.zarr") as st:
+            out = ingest_sources(st, factories, command="ingest robomimic", args={}, workers=w)
+            assert st.frame_encodings() == {} and len(out.added) == 8
+        stores[w] = _contents(tmp_path / f"w{w}.zarr")
+    assert stores[3] == stores[0] and len(stores[0][0]) == 8

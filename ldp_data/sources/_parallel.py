@@ -106,7 +106,7 @@ def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[T
                 src, current = factories[s](), s
             it = src.iter_episodes() if positions is None else src.iter_episodes_at(positions)
             for ep in it:
-                if not put(("ep", prepare_episode(ep, encodings() if encodings is not None else None))):
+                if not put(("ep", prepare_episode(ep, encodings))):
                     return
             if not put(("end", list(src.warnings))):
                 return
@@ -118,15 +118,33 @@ def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[T
 
 
 class _Heard:
-    """A worker process's view of the writer's frame encodings: the latest it was sent."""
+    """A worker process's view of the writer's frame encodings: the latest it was sent.
 
-    def __init__(self, inbox: Any, first: dict[str, FrameEncoding]) -> None:
-        self.inbox, self.latest = inbox, first
+    On a store that has none yet (a new one), the writer makes them from the first episode it
+    appends and then sends them, or an empty set, once it has heard back from its first task.
+    A worker other than that task's waits for this first word before it compresses (its episode
+    already read, checked and hashed): left raw, the episode would cost the writer its
+    compression, ~6x the append of one that came compressed."""
+
+    def __init__(self, inbox: Any, first: dict[str, FrameEncoding], stop: Any, first_task: bool) -> None:
+        self.inbox, self.latest, self.stop = inbox, first, stop
+        self.waiting = not first  # for the writer's first word
+        self.free_pass = first_task  # the writer's first task must not wait: its episode makes them
 
     def __call__(self) -> dict[str, FrameEncoding]:
+        if self.waiting:
+            if self.free_pass:
+                self.free_pass = False
+            else:
+                while not self.stop.is_set():  # a stopped writer: the episode stays raw, and is not sent
+                    try:
+                        self.latest, self.waiting = self.inbox.get(timeout=0.2), False
+                        break
+                    except queue.Empty:
+                        continue
         with contextlib.suppress(queue.Empty):
             while True:
-                self.latest = self.inbox.get_nowait()
+                self.latest, self.waiting = self.inbox.get_nowait(), False
         return self.latest
 
 
@@ -152,8 +170,9 @@ def _context(factories: Sequence[Callable[[], EpisodeSource]]) -> Any:
 
 
 def _process_main(factories: bytes, tasks: list[Task], out: Any, stop: Any, inbox: Any = None,
-                  first: dict[str, FrameEncoding] | None = None) -> None:
-    _produce(pickle.loads(factories), tasks, out, stop, _Heard(inbox, first or {}) if inbox is not None else None)
+                  first: dict[str, FrameEncoding] | None = None, first_task: bool = False) -> None:
+    heard = _Heard(inbox, first or {}, stop, first_task) if inbox is not None else None
+    _produce(pickle.loads(factories), tasks, out, stop, heard)
     if stop.is_set():  # the writer stopped listening: exit without flushing what it will not read
         out.cancel_join_thread()
 
@@ -195,6 +214,7 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
         return
     n = min(workers, max(len(tasks), 1))
     heard: dict[str, FrameEncoding] = encodings() if encodings is not None else {}
+    told = bool(heard)  # workers that start with no encodings wait for the first word (_Heard)
     inboxes: list[Any] = []
     if n == 1:
         stop: Any = threading.Event()
@@ -213,7 +233,7 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
         stop = ctx.Event()
         queues = [ctx.Queue(maxsize=QUEUE_DEPTH) for _ in range(n)]
         inboxes = [ctx.Queue() for _ in range(n)] if encodings is not None else [None] * n
-        procs = [ctx.Process(target=_process_main, args=(blob, tasks[w::n], queues[w], stop, inboxes[w], heard),
+        procs = [ctx.Process(target=_process_main, args=(blob, tasks[w::n], queues[w], stop, inboxes[w], heard, w == 0),
                              name=f"ldp-ingest-{w}", daemon=True) for w in range(n)]
     for p in procs:
         p.start()
@@ -229,20 +249,18 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
                         raise RuntimeError(f"ingest worker {proc.name} ended without a result "
                                            f"(exit code {getattr(proc, 'exitcode', None)})") from None
                     continue
-                if kind == "ep":
-                    yield s, value, []
-                    if encodings is not None:
-                        now = encodings()
-                        if now.keys() != heard.keys():  # a stream was made: tell the workers
-                            heard = now
-                            for box in inboxes:
-                                if box is not None:
-                                    box.put(now)
-                elif kind == "end":
-                    yield s, None, value
-                    break
-                else:
+                if kind not in ("ep", "end"):
                     raise value if isinstance(value, BaseException) else _unpack_error(*value)
+                yield (s, value, []) if kind == "ep" else (s, None, value)
+                if encodings is not None:
+                    now = encodings()
+                    if now.keys() != heard.keys() or not told:  # a stream was made, or the first word
+                        heard, told = now, True
+                        for box in inboxes:
+                            if box is not None:
+                                box.put(now)
+                if kind == "end":
+                    break
     finally:
         stop.set()
         for box in inboxes:  # a worker that has ended reads no more: do not wait on its pipe at exit

@@ -101,27 +101,31 @@ def stored_fraction_problem(ds: h5py.Dataset) -> str | None:
     would allocate the declared size. HDF5 allocates storage only when data is written, so a
     dataset with fewer stored chunks (or bytes) than its shape needs was never written whole.
     """
-    if ds.size == 0:
-        return None
     try:
-        plist = ds.id.get_create_plist()
-        if ds.is_virtual or plist.get_external_count() > 0:
+        dsid = ds.id
+        shape = dsid.shape  # the low-level calls: each high-level property re-asks HDF5 for a plist
+        if 0 in shape:
+            return None
+        plist = dsid.get_create_plist()
+        layout = plist.get_layout()
+        if layout == h5py.h5d.VIRTUAL or plist.get_external_count() > 0:
             return None  # the data lives in other files: nothing here to count
-        if ds.chunks is None:
-            if plist.get_layout() == h5py.h5d.COMPACT:
+        if layout != h5py.h5d.CHUNKED:
+            if layout == h5py.h5d.COMPACT:
                 return None
-            stored = ds.id.get_storage_size()
-            if stored < ds.nbytes:
-                return f"declares shape {ds.shape} ({ds.nbytes:,} bytes) but the file stores {stored:,} bytes of it"
+            stored = dsid.get_storage_size()
+            nbytes = int(np.prod(shape, dtype=np.int64)) * dsid.dtype.itemsize
+            if stored < nbytes:
+                return f"declares shape {shape} ({nbytes:,} bytes) but the file stores {stored:,} bytes of it"
             return None
         need = 1
-        for dim, c in zip(ds.shape, ds.chunks, strict=True):
+        for dim, c in zip(shape, plist.get_chunk(), strict=True):
             need *= -(-dim // c)
-        have = ds.id.get_num_chunks()
+        have = dsid.get_num_chunks()
     except (OSError, RuntimeError, ValueError) as exc:
         return f"storage cannot be read (truncated or corrupt?): {exc}"
     if have < need:
-        return f"declares shape {ds.shape} but the file stores only {have:,} of its {need:,} chunks"
+        return f"declares shape {shape} but the file stores only {have:,} of its {need:,} chunks"
     return None
 
 

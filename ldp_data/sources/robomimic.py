@@ -207,8 +207,11 @@ class RobomimicSource(EpisodeSource):
                 "missing: a state-only file (states and actions, no observations, like a raw robosuite demo); "
                 "render observations with 'ldp-data ingest render', or pass --state-only to store it without them")
 
-    def _dataset(self, demo: str, g: h5py.Group, name: str) -> h5py.Dataset:
+    def _dataset(self, demo: str, g: h5py.Group, name: str, label: str | None = None) -> h5py.Dataset:
+        """``g[name]`` checked to be a dataset whose shape the file backs; errors name ``label``
+        (default ``name``)."""
         ds = g[name]
+        name = label or name
         if not isinstance(ds, h5py.Dataset):
             raise SourceFieldError(self.path, demo, name, "is a group, expected a dataset")
         problem = stored_fraction_problem(ds)
@@ -252,25 +255,29 @@ class RobomimicSource(EpisodeSource):
                                        f"attribute says {declared} steps but actions has {n}")
         keys = self._obs_keys_for(demo, g)
         obs: list[tuple[str, h5py.Dataset]] = []
+        obs_g = g["obs"] if keys else None  # each group opened once: a lookup costs ~40 us
+        next_g = g["next_obs"] if keys and self.opts.final_obs and "next_obs" in g else None
         for key in keys:
-            if key not in g["obs"]:
+            assert obs_g is not None
+            if key not in obs_g:
                 raise SourceFieldError(self.path, demo, f"obs/{key}", "missing")
-            ds = self._dataset(demo, g, f"obs/{key}")
-            if ds.ndim == 0 or ds.shape[0] != n:
+            ds = self._dataset(demo, obs_g, key, f"obs/{key}")
+            shape, dtype = ds.shape, ds.dtype
+            if len(shape) == 0 or shape[0] != n:
                 raise SourceFieldError(self.path, demo, f"obs/{key}",
-                                       f"has {ds.shape[0] if ds.ndim else 0} steps but actions has {n}")
+                                       f"has {shape[0] if shape else 0} steps but actions has {n}")
             if key.endswith("_image"):
-                if ds.dtype != np.uint8:
-                    raise SourceFieldError(self.path, demo, f"obs/{key}", f"images must be uint8, got {ds.dtype}")
-                if ds.ndim != 4 or ds.shape[-1] not in (1, 3, 4):
-                    raise SourceFieldError(self.path, demo, f"obs/{key}", f"images must be (N, H, W, C), got {ds.shape}")
+                if dtype != np.uint8:
+                    raise SourceFieldError(self.path, demo, f"obs/{key}", f"images must be uint8, got {dtype}")
+                if len(shape) != 4 or shape[-1] not in (1, 3, 4):
+                    raise SourceFieldError(self.path, demo, f"obs/{key}", f"images must be (N, H, W, C), got {shape}")
             elif key.endswith("_depth"):
                 pass
-            elif not np.issubdtype(ds.dtype, np.number):
-                raise SourceFieldError(self.path, demo, f"obs/{key}", f"expected numbers, got {ds.dtype}")
-            if self.opts.final_obs and "next_obs" in g and key in g["next_obs"]:
-                nxt = self._dataset(demo, g, f"next_obs/{key}")
-                if nxt.shape != ds.shape:
+            elif not np.issubdtype(dtype, np.number):
+                raise SourceFieldError(self.path, demo, f"obs/{key}", f"expected numbers, got {dtype}")
+            if next_g is not None and key in next_g:
+                nxt = self._dataset(demo, next_g, key, f"next_obs/{key}")
+                if nxt.shape != shape:
                     raise SourceFieldError(self.path, demo, f"next_obs/{key}",
                                            f"shape {nxt.shape} differs from obs/{key} {ds.shape}")
             obs.append((f"obs/{key}", ds))

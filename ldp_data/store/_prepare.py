@@ -8,6 +8,7 @@ Kept apart from the store (no zarr, no store records) so a worker process starts
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from ldp_data.episode import Episode
@@ -24,7 +25,8 @@ class PreparedEpisode:
     encoded: dict[str, EncodedRows] = field(default_factory=dict)
 
 
-def prepare_episode(ep: Episode, encodings: dict[str, FrameEncoding] | None = None) -> PreparedEpisode:
+def prepare_episode(ep: Episode, encodings: dict[str, FrameEncoding] | Callable[[], dict[str, FrameEncoding]] | None = None,
+                    ) -> PreparedEpisode:
     """What :meth:`Store.append_episode` does before it touches the store — canonical task name,
     zero-width streams dropped, :meth:`Episode.validate`, the content hash — so an ingest worker
     can do it beside the writer. Raises what ``append_episode`` would.
@@ -32,10 +34,14 @@ def prepare_episode(ep: Episode, encodings: dict[str, FrameEncoding] | None = No
     ``encodings`` (:meth:`Store.frame_encodings`, the writer's) also moves the compression of
     those streams here: a worker hands over finished chunks, smaller to pass than the frames,
     and the writer only places them. A stream whose dtype or row shape differs stays raw (the
-    writer then casts or refuses it as it would), as do all of an episode with nothing else."""
+    writer then casts or refuses it as it would), as do all of an episode with nothing else.
+    A callable ``encodings`` is asked only once the episode is checked and hashed (a worker may
+    wait there for the writer's first encodings)."""
     ep = _with_canonical_task(ep.without_empty_streams())
     ep.validate()
     digest = ep.content_hash()
+    if callable(encodings):
+        encodings = encodings()
     if not encodings:
         return PreparedEpisode(ep, digest)
     todo = [k for k, enc in encodings.items() if k in ep.streams and enc.fits(ep.streams[k])]
