@@ -12,7 +12,7 @@ import pytest
 import zarr
 
 from ldp_data.errors import EpisodeNotFoundError, StoreError
-from ldp_data.store import Store, _read
+from ldp_data.store import Store, _pool, _read
 
 from .interop_fixtures import make_episode
 
@@ -263,7 +263,7 @@ def test_pool_threads_configurable(built: Path, monkeypatch: pytest.MonkeyPatch)
     steps = np.random.default_rng(3).integers(0, len(plain["done"]), size=40)
     for threads in ("1", "3"):
         monkeypatch.setenv("LDP_DATA_READ_THREADS", threads)
-        monkeypatch.setattr(_read, "_POOL", None)
+        monkeypatch.setattr(_pool, "_POOL", None)  # the decode pool lives in store/_pool.py
         got = Store.open(path).read_batch(steps, ["obs/agentview_image", "obs/wrist_image"])
         for name, rows in got.items():
             _same(rows, plain[name][steps])

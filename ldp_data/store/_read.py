@@ -206,6 +206,9 @@ def _run_all(reads: list[_Read]) -> None:
         else:
             data = memoryview(os.pread(rd.fd, rd.nbytes, rd.off))
         lay = _layout_for(rd.tasks[0].lay)
+        if lay.rows_per_chunk == 1 and lay._dctx is not None and rd.off >= 0:
+            _run_frames(rd, data, lay)
+            continue
         if len(rd.tasks) > 1 and lay._dctx is not None:  # one call decodes the read's chunks
             pieces = [data[t.off - rd.off : t.off - rd.off + t.nbytes] for t in rd.tasks]
             for t, rows in zip(rd.tasks, lay.decode_many(pieces), strict=True):
@@ -215,6 +218,23 @@ def _run_all(reads: list[_Read]) -> None:
             piece = data if rd.off < 0 else data[t.off - rd.off : t.off - rd.off + t.nbytes]
             rows = lay.decode(piece)
             t.out[t.out_pos] = rows[t.rows_in_chunk]
+
+
+def _run_frames(rd: _Read, data: memoryview, lay: Any) -> None:
+    """:func:`_run_all` for one-row chunks (frames): each decoded straight into its output row
+    (as :func:`_run_spans` does), a row asked for twice copied from the first."""
+    dctx, nbytes = lay._dctx, lay.chunk_nbytes
+    views: dict[int, memoryview] = {}
+    for t in rd.tasks:
+        dst = views.get(id(t.out))
+        if dst is None:
+            dst = views[id(t.out)] = memoryview(t.out.reshape(-1).view(np.uint8))  # gather's new arrays
+        raw = dctx.decompress(data[t.off - rd.off : t.off - rd.off + t.nbytes], max_output_size=nbytes)
+        if len(raw) != nbytes:
+            raise ValueError(f"{lay.dir}: a chunk decodes to {len(raw)} bytes, not {nbytes}")
+        pos = t.out_pos
+        for p in (range(pos.start or 0, pos.stop) if isinstance(pos, slice) else pos.tolist()):
+            dst[p * nbytes : (p + 1) * nbytes] = raw
 
 
 @dataclass
@@ -315,15 +335,23 @@ def _plan_spans(reader: DirectReader, lo: int, hi: int, out: np.ndarray) -> list
 
 
 def _run_spans(parts: list[tuple[_Span, int, int]]) -> None:
-    """Chunks ``[a, b)`` of each span: one read and one zstd call each."""
+    """Chunks ``[a, b)`` of each span: one read, and one zstd call per chunk whose bytes are
+    copied straight into the output's memory (through numpy, the array per chunk and the row
+    assignment cost ~5 us a chunk: a fifth of a window's read)."""
     for sp, a, b in parts:
         segs = sp.segs[a:b]
         base = int(segs[0, 0])
         data = memoryview(os.pread(sp.fd, int(segs[-1, 0] + segs[-1, 1]) - base, base))
         lay = _layout_for(sp.lay)
-        pieces = [data[o - base : o - base + n] for o, n in segs.tolist()]
-        for k, rows in enumerate(lay.decode_many(pieces)):
-            sp.out[sp.pos + a + k] = rows[0]
+        dctx, nbytes = lay._dctx, lay.chunk_nbytes
+        dst = memoryview(sp.out.reshape(-1).view(np.uint8))  # gather's own new, contiguous array
+        at = (sp.pos + a) * nbytes
+        for o, n in segs.tolist():
+            raw = dctx.decompress(data[o - base : o - base + n], max_output_size=nbytes)
+            if len(raw) != nbytes:
+                raise ValueError(f"{lay.dir}: a chunk decodes to {len(raw)} bytes, not {nbytes}")
+            dst[at : at + nbytes] = raw
+            at += nbytes
 
 
 def _decode_spans(spans: list[_Span]) -> None:
