@@ -286,3 +286,45 @@ def test_workers_on_a_new_store_without_image_streams(files: list[Path], tmp_pat
             assert st.frame_encodings() == {} and len(out.added) == 8
         stores[w] = _contents(tmp_path / f"w{w}.zarr")
     assert stores[3] == stores[0] and len(stores[0][0]) == 8
+
+
+@pytest.mark.parametrize("layout", [{}, {"image_codec": "zstd:3"}, {"image_codec": "none"},
+                                    {"frames_per_chunk": 4, "steps_per_shard": 16}])
+def test_planned_frame_encodings_are_those_the_first_append_makes(files: list[Path], tmp_path: Path,
+                                                                  layout: dict) -> None:
+    """Workers on a new store compress with encodings worked out from the first episode before
+    the files are checked (nothing written then); they are those the first append gives the
+    streams — a dictionary where it pays, plain zstd, raw, or none at all for chunks of several
+    frames."""
+    from ldp_data.store._prepare import prepare_episode
+
+    with RobomimicSource(str(files[0]), options=RobomimicOptions()) as src:
+        prepared = prepare_episode(next(iter(src.iter_episodes_at([0]))))
+    with Store.create(tmp_path / "s.zarr", **layout) as st:
+        guess = st.planned_frame_encodings(prepared.episode)
+        assert st.n_episodes == 0 and not any(k.startswith("obs/") for k in st.info.streams)
+        st.append_episode(prepared)
+        assert guess == st.frame_encodings()
+        assert bool(guess) == (layout.get("frames_per_chunk", 1) == 1)
+        assert st.planned_frame_encodings(prepared.episode) == {}  # its streams exist now
+
+
+def test_the_check_s_error_comes_before_a_worker_s(tmp_path: Path) -> None:
+    """On a new store the writer takes the workers' first episode before it checks the files. A
+    worker error met there (a corrupt frame of demo_0, which the check does not read) waits: the
+    check's own error (NaN actions in demo_1) is the one reported, as without workers."""
+    bad = tmp_path / "bad.hdf5"
+    write_robomimic(bad, n_demos=3, length=6, image_size=16, seed=4)
+    with h5py.File(bad, "a") as f:
+        f["data/demo_1/actions"][2, 0] = np.nan
+        frames = f["data/demo_0/obs/agentview_image"][()]
+        del f["data/demo_0/obs/agentview_image"]
+        ds = f.create_dataset("data/demo_0/obs/agentview_image", data=frames, compression="gzip", chunks=frames.shape)
+        info = ds.id.get_chunk_info(0)
+    with open(bad, "r+b") as fh:
+        fh.seek(info.byte_offset + 8)
+        fh.write(b"\xff" * 64)
+    for workers in (0, 2):
+        with pytest.raises(SourceFieldError, match=r"bad\.hdf5: demo_1: actions: NaN/inf at step 2"):
+            _ingest([bad], tmp_path / f"w{workers}.zarr", workers)
+        assert not (tmp_path / f"w{workers}.zarr").exists()

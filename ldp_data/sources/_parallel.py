@@ -9,8 +9,8 @@ The work is cut into *tasks*, in order: one per episode for a source that can re
 its position (:attr:`EpisodeSource.random_access`), one per file otherwise. Task ``t`` goes to
 worker ``t % n``; each worker runs its tasks in order and puts their episodes on its own bounded
 queue; the writer takes task ``t``'s episodes from queue ``t % n``. A worker is never more than
-``QUEUE_DEPTH`` episodes ahead, so memory stays bounded by a few episodes per worker, whatever
-the files' size.
+``QUEUE_DEPTH`` episodes ahead, or (a process) as many more as hold under ``HOLD_BYTES`` in all,
+so memory stays bounded per worker, whatever the files' size.
 
 ``workers=0`` reads inline (no threads); ``1`` reads on one thread of this process (h5py
 holds the GIL, hashing and zstd do not, so that alone overlaps reading with compressing);
@@ -37,6 +37,12 @@ if TYPE_CHECKING:
     from ldp_data.store._prepare import PreparedEpisode
 
 QUEUE_DEPTH = 2
+HOLD_BYTES = 32 << 20
+"""A worker process may run further ahead than ``QUEUE_DEPTH`` episodes while what it has
+prepared and the writer has not taken stays under this many bytes (:class:`_Gate`): ~19 episodes
+of 150 steps of two compressed 84x84 cameras, 2 of ALOHA's raw 480x640 ones. The writer's check
+of the files comes first, and workers that stopped after ``QUEUE_DEPTH`` episodes left a core
+idle through it (1.4 s of a 7.4 s ingest of 20k real steps)."""
 Task = tuple[int, list[int] | None]  # (source number, episode positions or None for all)
 
 
@@ -80,11 +86,45 @@ def _picklable(v: Any) -> bool:
     return True
 
 
+def held_bytes(p: PreparedEpisode) -> int:
+    """The bytes a prepared episode holds: its arrays and its compressed chunks."""
+    return (sum(int(getattr(v, "nbytes", 0)) for v in p.episode.streams.values())
+            + sum(len(c) for e in p.encoded.values() for c in e.chunks))
+
+
+class _Gate:
+    """How far a worker process runs ahead of the writer: ``QUEUE_DEPTH`` episodes whatever their
+    size, more while they hold under :data:`HOLD_BYTES` in all. Shared by the worker (``enter``
+    before it hands an episode over) and the writer (``leave`` once it took it)."""
+
+    def __init__(self, ctx: Any) -> None:
+        self.cond = ctx.Condition()
+        self.held = ctx.Array("q", 2, lock=False)  # episodes and bytes handed over, not yet taken
+
+    def enter(self, nbytes: int, stop: Any) -> bool:
+        with self.cond:
+            while not stop.is_set():
+                n, b = self.held[0], self.held[1]
+                if n < QUEUE_DEPTH or b + nbytes <= HOLD_BYTES:
+                    self.held[0], self.held[1] = n + 1, b + nbytes
+                    return True
+                self.cond.wait(0.2)
+        return False
+
+    def leave(self, nbytes: int) -> None:
+        with self.cond:
+            self.held[0] -= 1
+            self.held[1] -= nbytes
+            self.cond.notify_all()
+
+
 def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[Task], out: Any,
-             stop: Any, encodings: Callable[[], dict[str, FrameEncoding]] | None = None) -> None:
+             stop: Any, encodings: Callable[[], dict[str, FrameEncoding]] | None = None,
+             gate: _Gate | None = None) -> None:
     """Run ``tasks`` in order; put ``("ep", PreparedEpisode)`` items, then ``("end", warnings)``
     per task; on an error ``("error", packed)`` and return. ``encodings()``: the writer's frame
-    encodings as last heard, to compress with (:func:`~ldp_data.store.store.prepare_episode`)."""
+    encodings as last heard, to compress with (:func:`~ldp_data.store.store.prepare_episode`).
+    ``gate``: how far ahead to run (else ``out``'s own bound)."""
     from ldp_data.store._prepare import prepare_episode
 
     def put(item: Any) -> bool:
@@ -106,7 +146,10 @@ def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[T
                 src, current = factories[s](), s
             it = src.iter_episodes() if positions is None else src.iter_episodes_at(positions)
             for ep in it:
-                if not put(("ep", prepare_episode(ep, encodings))):
+                prepared = prepare_episode(ep, encodings)
+                if gate is not None and not gate.enter(held_bytes(prepared), stop):
+                    return
+                if not put(("ep", prepared)):
                     return
             if not put(("end", list(src.warnings))):
                 return
@@ -169,10 +212,10 @@ def _context(factories: Sequence[Callable[[], EpisodeSource]]) -> Any:
     return ctx
 
 
-def _process_main(factories: bytes, tasks: list[Task], out: Any, stop: Any, inbox: Any = None,
+def _process_main(factories: bytes, tasks: list[Task], out: Any, stop: Any, gate: _Gate, inbox: Any = None,
                   first: dict[str, FrameEncoding] | None = None, first_task: bool = False) -> None:
     heard = _Heard(inbox, first or {}, stop, first_task) if inbox is not None else None
-    _produce(pickle.loads(factories), tasks, out, stop, heard)
+    _produce(pickle.loads(factories), tasks, out, stop, heard, gate)
     if stop.is_set():  # the writer stopped listening: exit without flushing what it will not read
         out.cancel_join_thread()
 
@@ -216,6 +259,7 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
     heard: dict[str, FrameEncoding] = encodings() if encodings is not None else {}
     told = bool(heard)  # workers that start with no encodings wait for the first word (_Heard)
     inboxes: list[Any] = []
+    gates: list[_Gate] = []
     if n == 1:
         stop: Any = threading.Event()
         queues: list[Any] = [queue.Queue(maxsize=QUEUE_DEPTH)]
@@ -231,9 +275,11 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
                               f"({type(exc).__name__}: {exc}); use --workers 1") from None
         ctx = _context(factories)
         stop = ctx.Event()
-        queues = [ctx.Queue(maxsize=QUEUE_DEPTH) for _ in range(n)]
+        queues = [ctx.Queue() for _ in range(n)]  # bounded by the gates
+        gates = [_Gate(ctx) for _ in range(n)]
         inboxes = [ctx.Queue() for _ in range(n)] if encodings is not None else [None] * n
-        procs = [ctx.Process(target=_process_main, args=(blob, tasks[w::n], queues[w], stop, inboxes[w], heard, w == 0),
+        procs = [ctx.Process(target=_process_main, args=(blob, tasks[w::n], queues[w], stop, gates[w], inboxes[w],
+                                                         heard, w == 0),
                              name=f"ldp-ingest-{w}", daemon=True) for w in range(n)]
     for p in procs:
         p.start()
@@ -251,10 +297,12 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
                     continue
                 if kind not in ("ep", "end"):
                     raise value if isinstance(value, BaseException) else _unpack_error(*value)
+                if kind == "ep" and gates:
+                    gates[t % n].leave(held_bytes(value))
                 yield (s, value, []) if kind == "ep" else (s, None, value)
                 if encodings is not None:
                     now = encodings()
-                    if now.keys() != heard.keys() or not told:  # a stream was made, or the first word
+                    if now != heard or not told:  # a stream was made (or a guess corrected), or the first word
                         heard, told = now, True
                         for box in inboxes:
                             if box is not None:

@@ -215,7 +215,10 @@ def ingest_sources(
     commits them (``sources/_parallel.py``): 0 inline (the default: one episode in memory at a
     time), 1 one reader thread, N >= 2 N processes (the factories must then pickle:
     :func:`iter_factories` of a top-level class or ``functools.partial``). Each worker holds up
-    to ``QUEUE_DEPTH`` + 1 episodes, so sources with very long episodes are best left inline.
+    to ``QUEUE_DEPTH`` + 1 episodes, or more while they hold under ``HOLD_BYTES`` (worker
+    processes), so sources with very long episodes are best left inline. On a new store, worker
+    processes are told the streams' encodings from the first episode before the check
+    (:func:`_first_word`), so they compress while it runs.
     Episodes are appended in source order whatever ``workers`` is, so the store is the same.
     """
     from ldp_data.sources._parallel import plan_tasks, prepared_episodes
@@ -224,13 +227,22 @@ def ingest_sources(
         raise ConfigError(f"--workers: must be 0 or more, got {workers}")
     summary = IngestSummary()
     early = planned = None
+    guessed: dict[str, Any] = {}  # a new store's encodings, worked out from the first episode
+
+    def encodings() -> dict[str, Any]:
+        return store.frame_encodings() or guessed
+
     if workers >= 2:  # worker processes take a while to start: they start while the files are checked
         planned = []
         for make in sources:
             with make() as src:
                 planned.append((len(src.episode_keys()), src.random_access))
-        early = prepared_episodes(list(sources), plan_tasks(planned, workers), workers, store.frame_encodings)
+        early = prepared_episodes(list(sources), plan_tasks(planned, workers), workers, encodings)
     with contextlib.closing(early) if early is not None else contextlib.nullcontext():  # stops the workers
+        ahead: list[Any] = []
+        deferred: BaseException | None = None
+        if early is not None and not store.frame_encodings():
+            ahead, deferred = _first_word(store, early, guessed)
         checked: list[tuple[int, bool]] = []
         for i, make in enumerate(sources):  # validation pass: nothing is written until every file checks out
             with make() as src:
@@ -241,11 +253,43 @@ def ingest_sources(
                 if planned is not None and checked[i] != planned[i]:
                     raise SourceError(str(getattr(src, "path", f"source {i + 1}")),
                                       "changed while it was being checked (its episodes differ between two reads)")
+        if deferred is not None:
+            raise deferred  # a worker's error, once the files' own check found nothing
         if on_total:
             on_total(sum(n for n, _ in checked))
         if early is None:
             early = prepared_episodes(list(sources), plan_tasks(checked, workers), workers, store.frame_encodings)
-        return _append_all(store, command, args, summary, on_episode, early)
+        return _append_all(store, command, args, summary, on_episode, _replay(ahead, early))
+
+
+def _first_word(store: Store, feed: Generator[Any, None, None], guessed: dict[str, Any]) -> tuple[list[Any], BaseException | None]:
+    """On a store without image streams, before the files are checked: take the workers' items up
+    to the first episode, work out from it the encodings its streams will have
+    (:meth:`Store.planned_frame_encodings`, nothing written), and take one item more, which sends
+    the workers that word (the feed tells them before it waits). The workers then compress while
+    this thread checks the files, instead of waiting for the first append after it (measured:
+    a core idle for 1.4 s of a 7.4 s ingest of 20k real steps). Returns the items taken and the
+    error the feed raised, if any: it is raised only if the check finds nothing, whose own error
+    comes first, as without workers."""
+    ahead: list[Any] = []
+    try:
+        for item in feed:
+            ahead.append(item)
+            if item[1] is not None:
+                guessed.update(store.planned_frame_encodings(item[1].episode))
+                ahead.append(next(feed))
+                break
+    except StopIteration:
+        pass
+    except Exception as exc:  # noqa: BLE001 - raised after the check (ingest_sources)
+        return ahead, exc
+    return ahead, None
+
+
+def _replay(ahead: list[Any], feed: Generator[Any, None, None]) -> Generator[Any, None, None]:
+    """The items already taken from ``feed``, then the rest of it."""
+    yield from ahead
+    yield from feed
 
 
 def _append_all(store: Store, command: str, args: dict[str, Any], summary: IngestSummary,

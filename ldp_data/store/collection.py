@@ -604,6 +604,10 @@ class Collection:
         """Nothing: a collection takes no new episodes, so no ingest worker compresses for it."""
         return {}
 
+    def planned_frame_encodings(self, ep: Any) -> dict[str, Any]:
+        """Nothing, as :meth:`frame_encodings`."""
+        return {}
+
     @contextlib.contextmanager
     def operation(self, command: str, args: dict[str, Any] | None = None) -> Iterator[ProvenanceRecord]:
         """One provenance record per shard; the yielded record's ``summary`` is copied to each."""

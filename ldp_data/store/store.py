@@ -371,6 +371,34 @@ class Store:
                 out[name] = app.lay.frame_encoding
         return out
 
+    def planned_frame_encodings(self, ep: Episode) -> dict[str, FrameEncoding]:
+        """What :meth:`frame_encodings` will hold for the image streams of ``ep`` that the store
+        lacks, once ``ep`` is appended (each stream is made from its frames: the codec choice, the
+        dictionary): ingest workers compress with these before the first append, while the
+        writer still checks the files. Nothing is written. A wrong guess costs only time: the
+        appender compresses again chunks made with another encoding than the array's."""
+        if not self.writable or self._local_root is None:
+            return {}
+        ep = ep.without_empty_streams()
+        try:
+            specs = self._check_streams(ep, {k: v for k, v in ep.streams.items() if k not in self.info.streams})
+        except StoreFormatError:
+            return {}  # the append will say why
+        out: dict[str, FrameEncoding] = {}
+        for name, spec in specs.items():
+            dtype = np.dtype(spec.dtype)
+            if spec.kind != "image" or spec.frames_per_chunk != 1 or dtype.kind not in "biuf" or dtype.byteorder == ">":
+                continue
+            codec = make_codec(spec.codec, ep.streams[name])
+            if codec is None:
+                out[name] = FrameEncoding(dtype.newbyteorder("<").str, tuple(spec.shape), None)
+            elif isinstance(codec, ZstdCodec) and not codec.checksum:
+                out[name] = FrameEncoding(dtype.newbyteorder("<").str, tuple(spec.shape), int(codec.level))
+            elif hasattr(codec, "dictionary"):
+                out[name] = FrameEncoding(dtype.newbyteorder("<").str, tuple(spec.shape), int(codec.level),
+                                          codec.dictionary, codec.dict_type)
+        return out
+
     def read_frame(self, stream: str, step: int) -> np.ndarray:
         """One step of one stream by global step index (fast for images): for samplers."""
         if not 0 <= step < self.n_steps:
