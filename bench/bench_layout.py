@@ -314,13 +314,46 @@ def ingest_child(srcs: list[str], store: str, layout: dict) -> None:
     if "frames_per_chunk" in kw:
         kw["steps_per_shard"] = max(256, kw["frames_per_chunk"])
     t = time.perf_counter()
-    with Store.create(store, **kw) as st:
+    with _DescendantRss() as worker_rss, Store.create(store, **kw) as st:
         extra = {"workers": layout["workers"]} if "workers" in layout else {}
         s = ingest_sources(st, iter_factories(srcs, functools.partial(RobomimicSource, options=RobomimicOptions())),
                            command="bench", args={}, **extra)
     print(json.dumps({"seconds": time.perf_counter() - t, "steps": s.steps_added,
                       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                      "worker_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))
+                      "worker_peak_rss_mb": max(worker_rss.peak_mb,
+                                                resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)}))
+
+
+class _DescendantRss:
+    """The largest RSS any descendant process reached, sampled every 20 ms: ingest workers fork
+    from a fork server, so they are not this process's children and RUSAGE_CHILDREN never sees
+    them."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.peak_mb = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        import psutil
+
+        me = psutil.Process()
+        while not self._stop.wait(0.02):
+            for p in me.children(recursive=True):
+                try:
+                    self.peak_mb = max(self.peak_mb, p.memory_info().rss / 2**20)
+                except psutil.Error:
+                    continue
+
+    def __enter__(self) -> _DescendantRss:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
 def child(args: list[str]) -> dict:
