@@ -51,6 +51,25 @@ def flat_datasets(g: h5py.Group, prefix: str = "") -> list[tuple[str, h5py.Datas
     return out
 
 
+def child(g: h5py.Group, name: str) -> Any:
+    """``g[name]`` without most of h5py's per-lookup cost (~40 of ~90 us: link-access lists,
+    the object-type query), which a 150-step demo pays ~30 times to check and again to read."""
+    try:
+        oid = h5py.h5o.open(g.id, name.encode("utf-8"))
+    except (KeyError, ValueError):
+        return g[name]  # h5py's own error
+    if isinstance(oid, h5py.h5d.DatasetID):
+        return h5py.Dataset(oid)
+    if isinstance(oid, h5py.h5g.GroupID):
+        return h5py.Group(oid)
+    return g[name]
+
+
+def has(g: h5py.Group, name: str) -> bool:
+    """``name in g``, as h5py's ``Group.__contains__`` asks it of the group's id."""
+    return name.encode("utf-8") in g.id
+
+
 @dataclass
 class RobomimicOptions:
     obs_keys: Sequence[str] | None = None  # None: every key under obs/
@@ -210,7 +229,7 @@ class RobomimicSource(EpisodeSource):
     def _dataset(self, demo: str, g: h5py.Group, name: str, label: str | None = None) -> h5py.Dataset:
         """``g[name]`` checked to be a dataset whose shape the file backs; errors name ``label``
         (default ``name``)."""
-        ds = g[name]
+        ds = child(g, name)
         name = label or name
         if not isinstance(ds, h5py.Dataset):
             raise SourceFieldError(self.path, demo, name, "is a group, expected a dataset")
@@ -255,11 +274,11 @@ class RobomimicSource(EpisodeSource):
                                        f"attribute says {declared} steps but actions has {n}")
         keys = self._obs_keys_for(demo, g)
         obs: list[tuple[str, h5py.Dataset]] = []
-        obs_g = g["obs"] if keys else None  # each group opened once: a lookup costs ~40 us
-        next_g = g["next_obs"] if keys and self.opts.final_obs and "next_obs" in g else None
+        obs_g = child(g, "obs") if keys else None  # each group opened once
+        next_g = child(g, "next_obs") if keys and self.opts.final_obs and has(g, "next_obs") else None
         for key in keys:
             assert obs_g is not None
-            if key not in obs_g:
+            if not has(obs_g, key):
                 raise SourceFieldError(self.path, demo, f"obs/{key}", "missing")
             ds = self._dataset(demo, obs_g, key, f"obs/{key}")
             shape, dtype = ds.shape, ds.dtype
@@ -275,7 +294,7 @@ class RobomimicSource(EpisodeSource):
                 pass
             elif not np.issubdtype(dtype, np.number):
                 raise SourceFieldError(self.path, demo, f"obs/{key}", f"expected numbers, got {dtype}")
-            if next_g is not None and key in next_g:
+            if next_g is not None and has(next_g, key):
                 nxt = self._dataset(demo, next_g, key, f"next_obs/{key}")
                 if nxt.shape != shape:
                     raise SourceFieldError(self.path, demo, f"next_obs/{key}",
