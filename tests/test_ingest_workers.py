@@ -328,3 +328,24 @@ def test_the_check_s_error_comes_before_a_worker_s(tmp_path: Path) -> None:
         with pytest.raises(SourceFieldError, match=r"bad\.hdf5: demo_1: actions: NaN/inf at step 2"):
             _ingest([bad], tmp_path / f"w{workers}.zarr", workers)
         assert not (tmp_path / f"w{workers}.zarr").exists()
+
+
+@pytest.mark.parametrize("threshold", [1, 1000])
+def test_auto_workers(files: list[Path], serial: tuple, tmp_path: Path, threshold: int,
+                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """``workers=None`` (the CLI's default): processes from AUTO_PROCESS_EPISODES episodes on,
+    one reader thread below; the same store either way."""
+    import os
+
+    from ldp_data.sources import _parallel, base
+
+    cpus = len(os.sched_getaffinity(0))
+    assert base.auto_workers(base.AUTO_PROCESS_EPISODES - 1) == 1
+    assert base.auto_workers(base.AUTO_PROCESS_EPISODES) == (min(cpus, 4) if cpus >= 2 else 1)
+    monkeypatch.setattr(base, "AUTO_PROCESS_EPISODES", threshold)
+    used: list[int] = []
+    real = _parallel.prepared_episodes
+    monkeypatch.setattr(_parallel, "prepared_episodes", lambda f, t, w, e=None: (used.append(w), real(f, t, w, e))[1])
+    _ingest(files, tmp_path / "auto.zarr", None)  # type: ignore[arg-type]
+    assert used == [base.auto_workers(8)]
+    assert _contents(tmp_path / "auto.zarr") == serial[1]

@@ -88,10 +88,11 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             "--state-only", help="Accept files without obs/ (states and actions only); default: refuse them.")] = False,
         shard_index: ShardIndexOpt = None,
         num_shards: NumShardsOpt = None,
-        workers: Annotated[int, typer.Option(
+        workers: Annotated[int | None, typer.Option(
             "--workers", "-j", help="Read, decode, resize and hash episodes on: 0 this thread, 1 one reader thread, "
             "N>=2 N processes, which also compress the frames (episodes are still appended in file order: the store "
-            "is the same).")] = 1,
+            "is the same). Default: one process per CPU (at most 4) for 40 demos or more, else one reader thread.",
+            show_default=False)] = None,
         json_out: JsonOpt = False,
     ) -> None:
         """Ingest robomimic HDF5 files (demos, or rollouts in robomimic format).

@@ -202,7 +202,7 @@ def ingest_sources(
     args: dict[str, Any],
     on_episode: Callable[[Episode], None] | None = None,
     on_total: Callable[[int], None] | None = None,
-    workers: int = 0,
+    workers: int | None = 0,
 ) -> IngestSummary:
     """Validate every source, then append their episodes; on any error undo the whole command.
 
@@ -220,10 +220,11 @@ def ingest_sources(
     processes are told the streams' encodings from the first episode before the check
     (:func:`_first_word`), so they compress while it runs.
     Episodes are appended in source order whatever ``workers`` is, so the store is the same.
+    ``workers=None``: :func:`auto_workers` of the files' episode count.
     """
     from ldp_data.sources._parallel import plan_tasks, prepared_episodes
 
-    if workers < 0:
+    if workers is not None and workers < 0:
         raise ConfigError(f"--workers: must be 0 or more, got {workers}")
     summary = IngestSummary()
     early = planned = None
@@ -232,11 +233,14 @@ def ingest_sources(
     def encodings() -> dict[str, Any]:
         return store.frame_encodings() or guessed
 
-    if workers >= 2:  # worker processes take a while to start: they start while the files are checked
+    if workers is None or workers >= 2:  # processes take a while to start: they start while the files are checked
         planned = []
         for make in sources:
             with make() as src:
                 planned.append((len(src.episode_keys()), src.random_access))
+        if workers is None:
+            workers = auto_workers(sum(n for n, _ in planned))
+    if workers >= 2:
         early = prepared_episodes(list(sources), plan_tasks(planned, workers), workers, encodings)
     with contextlib.closing(early) if early is not None else contextlib.nullcontext():  # stops the workers
         ahead: list[Any] = []
@@ -260,6 +264,23 @@ def ingest_sources(
         if early is None:
             early = prepared_episodes(list(sources), plan_tasks(checked, workers), workers, store.frame_encodings)
         return _append_all(store, command, args, summary, on_episode, _replay(ahead, early))
+
+
+AUTO_PROCESS_EPISODES = 40
+"""From this many episodes, ``workers=None`` reads on processes: below it their start-up (~0.4 s)
+costs more than they save (measured on real 84x84 Lift renders, 2 cores: 20 demos 0.69x the
+h5py + zstd floor with 2 processes against 0.77x with one reader thread; 60 demos 1.03x against
+0.93x)."""
+
+
+def auto_workers(episodes: int) -> int:
+    """``workers=None``: one process per CPU (at most 4: the single writer keeps up with about
+    that many) for :data:`AUTO_PROCESS_EPISODES` episodes or more on two CPUs or more, else one
+    reader thread."""
+    import os
+
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return min(cpus, 4) if cpus >= 2 and episodes >= AUTO_PROCESS_EPISODES else 1
 
 
 def _first_word(store: Store, feed: Generator[Any, None, None], guessed: dict[str, Any]) -> tuple[list[Any], BaseException | None]:
