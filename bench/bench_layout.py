@@ -436,14 +436,15 @@ def main() -> None:
     ap.add_argument("--reads", type=int, default=1000, help="random steps and windows read per store and rep")
     ap.add_argument("--sample-steps", type=int, default=3000, help="frames per camera in the codec table")
     ap.add_argument("--parts", default="codecs,stores,rss", help="comma-separated: codecs, stores, rss")
-    ap.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2], help="ingest workers to compare (default layout)")
+    ap.add_argument("--workers", type=_workers_arg, nargs="+", default=[None, 0, 1, 2],
+                    help="ingest workers to compare (default layout); 'auto' is the CLI's default (auto_workers)")
     ap.add_argument("--only-default", action="store_true", help="stores part: the default layout only (floor and workers)")
     ap.add_argument("--json", action="store_true", help="print every figure as one JSON object on stdout")
     ap.add_argument("--smoke", action="store_true", help="tiny synthetic sizes that finish in seconds, so CI can check the script still runs (the figures mean nothing)")
     args = ap.parse_args()
     global OUT
     if args.smoke:
-        args.reps, args.reads, args.sample_steps, args.workers = 1, 20, 100, [1, 2]
+        args.reps, args.reads, args.sample_steps, args.workers = 1, 20, 100, [None, 2]
         OUT = Path(tempfile.mkdtemp(prefix="bench_layout_"))
     OUT.mkdir(parents=True, exist_ok=True)
     say = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
@@ -493,8 +494,8 @@ def main() -> None:
         say(f"\n## stores: PNG of all {n_png} frames {png_bytes / 1e6:.1f} MB (PIL default, one file per frame)")
         layouts = store_layouts(quick=args.smoke or args.only_default)
         first = next(iter(layouts))
-        jobs = [("floor", None)] + [(f"{name} | workers {w}" if w != 1 else name, {**lay, "workers": w})
-                                    for name, lay in layouts.items() for w in (args.workers if name == first else [1])]
+        jobs = [("floor", None)] + [(name if w is None else f"{name} | workers {w}", {**lay, "workers": w})
+                                    for name, lay in layouts.items() for w in (args.workers if name == first else [None])]
         runs = {name: [] for name, _ in jobs}
         for rep in range(args.reps):
             for name, lay in jobs[rep % len(jobs):] + jobs[: rep % len(jobs)]:
@@ -506,7 +507,7 @@ def main() -> None:
                 r = child(["_ingest", json.dumps(lay), str(store), str(src)])
                 r["image_mb"] = image_bytes(store) / 1e6
                 r["store_mb"] = dir_size(store) / 1e6
-                if lay.get("workers", 1) == 1:
+                if lay.get("workers") is None:  # the default: reads do not depend on the workers (same bytes)
                     r["step_rate"], r["window_rate"] = read_times(store, cams, rng, args.reads)
                     if rep == 0:
                         r["zarr_bit_exact"] = zarr_reads_back(store, src, cams)
@@ -555,7 +556,7 @@ def main() -> None:
                 shutil.rmtree(store, ignore_errors=True)
                 r = child(["_ingest", json.dumps({"workers": w}), str(store), str(s)])
                 shutil.rmtree(store, ignore_errors=True)
-                rows[f"workers {w}, {s.name}"] = {"steps": r["steps"], "peak_rss_mb": r["peak_rss_mb"],
+                rows[f"workers {'auto' if w is None else w}, {s.name}"] = {"steps": r["steps"], "peak_rss_mb": r["peak_rss_mb"],
                                                   "worker_peak_rss_mb": r["worker_peak_rss_mb"],
                                                   "steps_per_s": r["steps"] / r["seconds"]}
         say("\n## ingest peak RSS at two file sizes (default layout)")
@@ -569,6 +570,10 @@ def main() -> None:
         print(json.dumps(result, indent=1, default=float))
     if args.smoke:
         shutil.rmtree(OUT, ignore_errors=True)
+
+
+def _workers_arg(text: str) -> int | None:
+    return None if text == "auto" else int(text)
 
 
 def make_copies(src: Path, dst: Path, times: int) -> None:
