@@ -591,7 +591,9 @@ def make_copies(src: Path, dst: Path, times: int) -> None:
                 if k >= len(f["data"]):  # the store skips an episode it already holds: make each copy differ
                     a = data[f"demo_{k}"]["actions"]
                     v = np.float32(a[0, 0])  # the store keeps actions as float32: step in float32
-                    a[0, 0] = np.nextafter(v, np.float32(np.inf if k // len(f["data"]) == 1 else -np.inf))
+                    for _ in range(k // len(f["data"])):  # copy c: c float steps up
+                        v = np.nextafter(v, np.float32(np.inf))
+                    a[0, 0] = v
                 k += 1
         if "mask" in f:
             f.copy(f["mask"], g, name="mask")

@@ -37,12 +37,14 @@ if TYPE_CHECKING:
     from ldp_data.store._prepare import PreparedEpisode
 
 QUEUE_DEPTH = 2
-HOLD_BYTES = 32 << 20
+HOLD_BYTES = 16 << 20
 """A worker process may run further ahead than ``QUEUE_DEPTH`` episodes while what it has
-prepared and the writer has not taken stays under this many bytes (:class:`_Gate`): ~19 episodes
-of 150 steps of two compressed 84x84 cameras, 2 of ALOHA's raw 480x640 ones. The writer's check
-of the files comes first, and workers that stopped after ``QUEUE_DEPTH`` episodes left a core
-idle through it (1.4 s of a 7.4 s ingest of 20k real steps)."""
+prepared and the writer has not taken stays under this many bytes (:class:`_Gate`): ~9 episodes
+of 150 steps of two compressed 84x84 cameras; larger episodes go ``QUEUE_DEPTH`` at a time, as
+before. The writer's check of the files comes first, and workers that stopped after
+``QUEUE_DEPTH`` episodes left a core idle through it (1.4 s of a 7.4 s ingest of 20k real
+steps). Measured on real renders, a worker's peak RSS at 6.8k / 20k / 41k steps: 105 / 143 /
+146 MB (32 MB: 119 / 186 / 223 MB, no faster; none: ~93 MB, 8 % slower at 20k and 41k)."""
 Task = tuple[int, list[int] | None]  # (source number, episode positions or None for all)
 
 
