@@ -304,9 +304,14 @@ class _Span:
 
     lay: Any
     fd: int
-    segs: np.ndarray  # (n, 2) uint64: each chunk's offset and size in the file
+    segs: list[list[int]]  # each chunk's offset and size in the file (Python ints: a window's
+    # dozen chunks are checked and split faster than numpy can be asked about them)
     out: np.ndarray
     pos: int
+    nbytes: int  # compressed, in all
+
+
+_EMPTY = int(EMPTY)
 
 
 def _plan_spans(reader: DirectReader, lo: int, hi: int, out: np.ndarray) -> list[_Span] | None:
@@ -325,11 +330,15 @@ def _plan_spans(reader: DirectReader, lo: int, hi: int, out: np.ndarray) -> list
         entry = reader._file(k)
         if entry is None or entry[1] is None:
             return None
-        segs = entry[1][first : first + stop - c]
-        off, size = segs[:, 0], segs[:, 1]
-        if (off == EMPTY).any() or (off[1:] != off[:-1] + size[:-1]).any() or int(size.sum()) > _MAX_READ:
+        segs = entry[1][first : first + stop - c].tolist()
+        at, total = segs[0][0], 0
+        for o, n in segs:
+            if o != at or o == _EMPTY:  # a chunk never written, or not right after the one before
+                return None
+            at, total = o + n, total + n
+        if total > _MAX_READ:
             return None
-        spans.append(_Span(lay, entry[0], segs, out, c - lo))
+        spans.append(_Span(lay, entry[0], segs, out, c - lo, total))
         c = stop
     return spans
 
@@ -340,13 +349,13 @@ def _run_spans(parts: list[tuple[_Span, int, int]]) -> None:
     assignment cost ~5 us a chunk: a fifth of a window's read)."""
     for sp, a, b in parts:
         segs = sp.segs[a:b]
-        base = int(segs[0, 0])
-        data = memoryview(os.pread(sp.fd, int(segs[-1, 0] + segs[-1, 1]) - base, base))
+        base = segs[0][0]
+        data = memoryview(os.pread(sp.fd, segs[-1][0] + segs[-1][1] - base, base))
         lay = _layout_for(sp.lay)
         dctx, nbytes = lay._dctx, lay.chunk_nbytes
         dst = memoryview(sp.out.reshape(-1).view(np.uint8))  # gather's own new, contiguous array
         at = (sp.pos + a) * nbytes
-        for o, n in segs.tolist():
+        for o, n in segs:
             raw = dctx.decompress(data[o - base : o - base + n], max_output_size=nbytes)
             if len(raw) != nbytes:
                 raise ValueError(f"{lay.dir}: a chunk decodes to {len(raw)} bytes, not {nbytes}")
@@ -358,22 +367,24 @@ def _decode_spans(spans: list[_Span]) -> None:
     """The spans' chunks, split over the decode pool by cost like :func:`_decode`."""
     n_chunks = sum(len(sp.segs) for sp in spans)
     n = min(read_threads(), n_chunks)
-    nbytes = sum(int(sp.segs[:, 1].sum()) for sp in spans)
+    nbytes = sum(sp.nbytes for sp in spans)
     if n_chunks < 2 * PARALLEL_MIN or n < 2 or nbytes < SPAN_PARALLEL_BYTES:
         _run_spans([(sp, 0, len(sp.segs)) for sp in spans])
         return
     total = nbytes + n_chunks * _CHUNK_COST
     shares: list[list[tuple[_Span, int, int]]] = [[]]
     done = 0
+    cut = total / n  # where the next share starts
     for sp in spans:
         a = 0
-        for j, cj in enumerate((sp.segs[:, 1] + _CHUNK_COST).tolist()):
-            if done >= total * len(shares) / n and len(shares) < n:
+        for j, (_, size) in enumerate(sp.segs):
+            if done >= cut and len(shares) < n:
                 if j > a:
                     shares[-1].append((sp, a, j))
                     a = j
                 shares.append([])
-            done += cj
+                cut = total * len(shares) / n
+            done += size + _CHUNK_COST
         shares[-1].append((sp, a, len(sp.segs)))
     shares = [s for s in shares if s]
     futures = [decode_pool().submit(_run_spans, s) for s in shares[1:]]
