@@ -196,9 +196,10 @@ class _Heard:
 def _context(factories: Sequence[Callable[[], EpisodeSource]]) -> Any:
     """Where worker processes come from: a fork server where the platform has one, else spawn.
 
-    A spawned worker imports this package afresh (~0.7 s of CPU each: zarr, pydantic, h5py),
-    the same import on both cores at once while the writer checks the files. The fork server is
-    one process that imports it (and the caller's main module) once; each worker is then forked
+    A spawned worker imports what it needs afresh (~0.33 s of CPU each; ~0.75 s while that
+    included zarr and the store), the same import on both cores at once while the writer checks
+    the files. The fork server is one process that imports it (and the caller's main module)
+    once; each worker is then forked
     from it, a few milliseconds. Like spawn, it never forks the writer itself, whose threads
     (zarr's I/O loop, the decode pool) a fork would copy mid-step. Its preload takes effect when
     the server starts, on the first ingest of this process; later ones reuse that server."""
