@@ -349,3 +349,20 @@ def test_auto_workers(files: list[Path], serial: tuple, tmp_path: Path, threshol
     _ingest(files, tmp_path / "auto.zarr", None)  # type: ignore[arg-type]
     assert used == [base.auto_workers(8)]
     assert _contents(tmp_path / "auto.zarr") == serial[1]
+
+
+def test_start_early_only_starts_the_fork_server(files: list[Path], serial: tuple, tmp_path: Path) -> None:
+    """The CLI starts the workers' fork server before it opens the store (``start_early``); the
+    ingest then uses it and gives the serial store. A file that is not there fails there, with
+    the ingest's own one-line error."""
+    from ldp_data.errors import SourceError
+    from ldp_data.sources.base import start_early
+
+    factories = iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=RobomimicOptions()))
+    start_early(factories, 2)
+    start_early(factories, None)  # 8 demos: one reader thread, nothing to start
+    with Store.create(tmp_path / "early.zarr", frames_per_chunk=4) as st:
+        ingest_sources(st, factories, command="ingest robomimic", args={}, workers=2)
+    assert _contents(tmp_path / "early.zarr") == serial[1]
+    with pytest.raises(SourceError, match=r"nope\.hdf5: no such file"):
+        start_early(iter_factories([str(tmp_path / "nope.hdf5")], RobomimicSource), None)

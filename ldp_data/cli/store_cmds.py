@@ -110,9 +110,8 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             if json_out:
                 print_json({"added": 0, "files": 0, "shard": shard})
             return
-        from ldp_data.sources.base import ingest_sources, iter_factories, parse_image_size
+        from ldp_data.sources.base import ingest_sources, iter_factories, parse_image_size, start_early
         from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
-        from ldp_data.store import Store
 
         opts = RobomimicOptions(
             obs_keys=[k.strip() for k in obs_keys.split(",") if k.strip()] if obs_keys else None,
@@ -127,13 +126,16 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
             state_only=state_only,
         )
         args = {"files": [str(f) for f in files], "options": {k: v for k, v in vars(opts).items()}}
+        factories = iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=opts))
+        start_early(factories, workers)  # the workers' fork server imports while zarr and the store do
+        from ldp_data.store import Store
+
         with Store.open_or_create(store, command="ingest robomimic", image_codec=image_codec,
                                   frames_per_chunk=frames_per_chunk, steps_per_shard=max(256, frames_per_chunk)) as st:
             with progress() as bar:
                 task_id = bar.add_task("ingest robomimic", total=None)
                 summary = ingest_sources(
-                    st, iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=opts)),
-                    command="ingest robomimic", args=args,
+                    st, factories, command="ingest robomimic", args=args,
                     on_total=lambda n: bar.update(task_id, total=n),
                     on_episode=lambda ep: bar.advance(task_id), workers=workers,
                 )

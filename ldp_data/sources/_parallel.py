@@ -223,6 +223,14 @@ def _process_main(factories: bytes, tasks: list[Task], out: Any, stop: Any, gate
         out.cancel_join_thread()
 
 
+def start_fork_server(factories: Sequence[Callable[[], EpisodeSource]]) -> None:
+    """Start the fork server :func:`_context` uses, with its preload, without waiting for it."""
+    if _context(factories).get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+
+        forkserver.ensure_running()
+
+
 def prepared_episodes(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], workers: int,
                       encodings: Callable[[], dict[str, FrameEncoding]] | None = None,
                       ) -> Generator[tuple[int, PreparedEpisode | None, list[str]], None, None]:

@@ -283,6 +283,25 @@ def auto_workers(episodes: int) -> int:
     return min(cpus, 4) if cpus >= 2 and episodes >= AUTO_PROCESS_EPISODES else 1
 
 
+def start_early(sources: Sequence[Callable[[], EpisodeSource]], workers: int | None) -> None:
+    """Start the worker processes' fork server now, where ``workers`` (``None``: by
+    :func:`auto_workers`) will read on processes: its imports (~0.35 s) then overlap what the
+    caller does before :func:`ingest_sources`, such as creating the store. Only a head start:
+    the ingest starts it anyway, and nothing else changes."""
+    if workers is not None and workers < 2:
+        return
+    if workers is None:
+        n = 0
+        for make in sources:
+            with make() as src:
+                n += len(src.episode_keys())
+        workers = auto_workers(n)
+    if workers >= 2:
+        from ldp_data.sources._parallel import start_fork_server
+
+        start_fork_server(sources)
+
+
 def _first_word(store: Store, feed: Generator[Any, None, None], guessed: dict[str, Any]) -> tuple[list[Any], BaseException | None]:
     """On a store without image streams, before the files are checked: take the workers' items up
     to the first episode, work out from it the encodings its streams will have
