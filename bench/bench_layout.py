@@ -306,18 +306,20 @@ def floor_child(src: str) -> None:
 
 def ingest_child(srcs: list[str], store: str, layout: dict) -> None:
     sys.path.insert(0, str(ROOT))
-    from ldp_data.sources.base import ingest_sources, iter_factories
+    from ldp_data.sources.base import ingest_sources, iter_factories, start_early
     from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
     from ldp_data.store import Store
 
     kw = {k: layout[k] for k in ("image_codec", "frames_per_chunk") if k in layout}
     if "frames_per_chunk" in kw:
         kw["steps_per_shard"] = max(256, kw["frames_per_chunk"])
+    workers = layout.get("workers")
+    factories = iter_factories(srcs, functools.partial(RobomimicSource, options=RobomimicOptions()))
     t = time.perf_counter()
-    with _DescendantRss() as worker_rss, Store.create(store, **kw) as st:
-        extra = {"workers": layout["workers"]} if "workers" in layout else {}
-        s = ingest_sources(st, iter_factories(srcs, functools.partial(RobomimicSource, options=RobomimicOptions())),
-                           command="bench", args={}, **extra)
+    with _DescendantRss() as worker_rss:
+        start_early(factories, workers)  # as `ingest robomimic` does, before it opens the store
+        with Store.create(store, **kw) as st:
+            s = ingest_sources(st, factories, command="bench", args={}, workers=workers)
     print(json.dumps({"seconds": time.perf_counter() - t, "steps": s.steps_added,
                       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                       "worker_peak_rss_mb": max(worker_rss.peak_mb,
