@@ -73,18 +73,24 @@ def test_workers_frames_bit_exact(files: list[Path], tmp_path: Path) -> None:
 def test_a_bad_demo_in_a_worker_fails_the_whole_ingest(files: list[Path], tmp_path: Path) -> None:
     bad = tmp_path / "bad.hdf5"
     write_robomimic(bad, n_demos=4, length=6, image_size=16, seed=3)
-    with h5py.File(bad, "a") as f:  # a corrupt compressed image chunk: validation reads no frames, the worker does
-        frames = f["data/demo_2/obs/agentview_image"][()]
-        del f["data/demo_2/obs/agentview_image"]
-        ds = f.create_dataset("data/demo_2/obs/agentview_image", data=frames, compression="gzip", chunks=frames.shape)
-        info = ds.id.get_chunk_info(0)
-    with open(bad, "r+b") as fh:
-        fh.seek(info.byte_offset + 8)
-        fh.write(b"\xff" * 64)
+    _corrupt_frames(bad, "demo_2")
     for workers in (1, 2):
         with pytest.raises(SourceFieldError, match=r"bad\.hdf5: data/demo_2|bad\.hdf5: demo_2: data: cannot be read"):
             _ingest([files[1], bad], tmp_path / f"w{workers}.zarr", workers)
         assert not (tmp_path / f"w{workers}.zarr").exists()  # a failed first ingest leaves nothing
+
+
+def _corrupt_frames(path: Path, demo: str) -> None:
+    """Rewrite ``demo``'s agentview frames as one gzip chunk and spoil its deflate stream: the
+    file's check reads no frames, a worker reading the demo does."""
+    name = f"data/{demo}/obs/agentview_image"
+    with h5py.File(path, "a") as f:
+        frames = f[name][()]
+        del f[name]
+        info = f.create_dataset(name, data=frames, compression="gzip", chunks=frames.shape).id.get_chunk_info(0)
+    with open(path, "r+b") as fh:
+        fh.seek(info.byte_offset + 8)
+        fh.write(b"\xff" * 64)
 
 
 @pytest.mark.slow
@@ -317,13 +323,7 @@ def test_the_check_s_error_comes_before_a_worker_s(tmp_path: Path) -> None:
     write_robomimic(bad, n_demos=3, length=6, image_size=16, seed=4)
     with h5py.File(bad, "a") as f:
         f["data/demo_1/actions"][2, 0] = np.nan
-        frames = f["data/demo_0/obs/agentview_image"][()]
-        del f["data/demo_0/obs/agentview_image"]
-        ds = f.create_dataset("data/demo_0/obs/agentview_image", data=frames, compression="gzip", chunks=frames.shape)
-        info = ds.id.get_chunk_info(0)
-    with open(bad, "r+b") as fh:
-        fh.seek(info.byte_offset + 8)
-        fh.write(b"\xff" * 64)
+    _corrupt_frames(bad, "demo_0")
     for workers in (0, 2):
         with pytest.raises(SourceFieldError, match=r"bad\.hdf5: demo_1: actions: NaN/inf at step 2"):
             _ingest([bad], tmp_path / f"w{workers}.zarr", workers)
