@@ -165,8 +165,9 @@ def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[T
 class _Heard:
     """A worker process's view of the writer's frame encodings: the latest it was sent.
 
-    On a store that has none yet (a new one), the writer makes them from the first episode it
-    appends and then sends them, or an empty set, once it has heard back from its first task.
+    On a store that has none yet (a new one), the writer works them out from the first episode
+    (:meth:`~ldp_data.store.store.Store.planned_frame_encodings`) and sends them, or an empty set,
+    once it has heard back from its first task.
     A worker other than that task's waits for this first word before it compresses (its episode
     already read, checked and hashed): left raw, the episode would cost the writer its
     compression, ~6x the append of one that came compressed."""
@@ -199,8 +200,7 @@ def _context(factories: Sequence[Callable[[], EpisodeSource]]) -> Any:
     A spawned worker imports what it needs afresh (~0.33 s of CPU each; ~0.75 s while that
     included zarr and the store), the same import on both cores at once while the writer checks
     the files. The fork server is one process that imports it (and the caller's main module)
-    once; each worker is then forked
-    from it, a few milliseconds. Like spawn, it never forks the writer itself, whose threads
+    once; each worker is then forked from it, a few milliseconds. Like spawn, it never forks the writer itself, whose threads
     (zarr's I/O loop, the decode pool) a fork would copy mid-step. Its preload takes effect when
     the server starts, on the first ingest of this process; later ones reuse that server."""
     if "forkserver" not in mp.get_all_start_methods():

@@ -274,9 +274,10 @@ h5py + zstd floor with 2 processes against 0.77x with one reader thread; 60 demo
 
 
 def auto_workers(episodes: int) -> int:
-    """``workers=None``: one process per CPU (at most 4: the single writer keeps up with about
-    that many) for :data:`AUTO_PROCESS_EPISODES` episodes or more on two CPUs or more, else one
-    reader thread."""
+    """``workers=None``: one process per CPU, at most 4, for :data:`AUTO_PROCESS_EPISODES`
+    episodes or more on two CPUs or more, else one reader thread. (The cap is an estimate, not
+    measured beyond 2 cores: the single writer spends ~120 us a step, a worker ~450, so about
+    four workers keep it busy.)"""
     import os
 
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
