@@ -366,3 +366,51 @@ def test_start_early_only_starts_the_fork_server(files: list[Path], serial: tupl
     assert _contents(tmp_path / "early.zarr") == serial[1]
     with pytest.raises(SourceError, match=r"nope\.hdf5: no such file"):
         start_early(iter_factories([str(tmp_path / "nope.hdf5")], RobomimicSource), None)
+
+
+_SLOW_WRITER = """
+import functools, sys, time
+from ldp_data.sources.base import ingest_sources, iter_factories
+from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
+from ldp_data.store import Store
+import ldp_data.store.store as S
+
+def slow(self, ep):
+    print("appending", flush=True)
+    time.sleep(60)
+
+if __name__ == "__main__":
+    S.Store.append_episode = slow
+    files = sys.argv[2:]
+    with Store.create(sys.argv[1]) as st:
+        ingest_sources(st, iter_factories(files, functools.partial(RobomimicSource, options=RobomimicOptions())),
+                       command="ingest robomimic", args={}, workers=2)
+"""
+
+
+def test_workers_end_when_the_writer_is_killed(files: list[Path], tmp_path: Path) -> None:
+    """A writer killed (SIGKILL) while its worker processes wait on it: they see it gone and
+    exit, and so does the fork server, instead of waiting for ever."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    script = tmp_path / "slow_writer.py"
+    script.write_text(_SLOW_WRITER)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path / "s.zarr"), *map(str, files)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "appending"
+        time.sleep(0.5)  # the workers fill what they may hold and wait
+        helpers = psutil.Process(proc.pid).children(recursive=True)
+        assert len(helpers) >= 3, helpers  # the fork server and two workers (and a resource tracker)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        gone, alive = psutil.wait_procs(helpers, timeout=10)
+        assert not alive, [p.cmdline()[-1][:80] for p in alive]
+    finally:
+        if proc.poll() is None:
+            proc.kill()

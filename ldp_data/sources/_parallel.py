@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import multiprocessing as mp
+import os
 import pickle
 import queue
 import threading
@@ -215,8 +216,25 @@ def _context(factories: Sequence[Callable[[], EpisodeSource]]) -> Any:
     return ctx
 
 
+def _exit_with_the_writer() -> None:
+    """In a worker process: exit at once if the writer dies (killed before it could say stop).
+    A worker waits on the writer in several places — for room to hand an episode over, for the
+    first word, at exit for its queue's pipe to drain — and would otherwise wait for ever. It
+    holds nothing the writer needs: the store is the writer's to recover."""
+    parent = mp.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        parent.join()  # returns when the writer's end of the sentinel pipe closes
+        os._exit(1)
+
+    threading.Thread(target=watch, name="ldp-ingest-watch", daemon=True).start()
+
+
 def _process_main(factories: bytes, tasks: list[Task], out: Any, stop: Any, gate: _Gate, inbox: Any = None,
                   first: dict[str, FrameEncoding] | None = None, first_task: bool = False) -> None:
+    _exit_with_the_writer()
     heard = _Heard(inbox, first or {}, stop, first_task) if inbox is not None else None
     _produce(pickle.loads(factories), tasks, out, stop, heard, gate)
     if stop.is_set():  # the writer stopped listening: exit without flushing what it will not read
