@@ -241,3 +241,47 @@ def test_gzip_chunks_inflated_on_threads_read_as_h5py_reads_them(tmp_path: Path,
             np.testing.assert_array_equal(got, want)
             assert got.dtype == want.dtype and got.shape == want.shape and got.flags.writeable, name
             assert bool(seen) == (name in ("gzip1", "gzip4", "floats")), name  # which took the threaded path
+
+
+def test_gzip_chunks_read_with_a_tail_row_out_of_order_and_without_a_file_descriptor(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``read_dataset(ds, tail)`` is ``ds[()]`` with ``tail``'s last row after it, whichever way
+    the raw chunks are read: one read of chunks stored back to back, one read per chunk where
+    they were written out of order, ``read_direct_chunk`` where the file has no descriptor
+    (HDF5's in-memory driver); a tail of another dtype is joined as numpy would."""
+    import h5py
+
+    from ldp_data.sources import robomimic
+
+    monkeypatch.setattr(robomimic, "_INFLATE_MIN_BYTES", 0)
+    rng = np.random.default_rng(1)
+    frames = rng.integers(0, 256, (9, 6, 5, 3), dtype=np.uint8)
+    nxt = rng.integers(0, 256, (9, 6, 5, 3), dtype=np.uint8)
+    path = tmp_path / "f.hdf5"
+    with h5py.File(path, "w") as f:
+        f.create_dataset("in_order", data=frames, chunks=(1, 6, 5, 3), compression="gzip")
+        f.create_dataset("in_threes", data=frames, chunks=(3, 6, 5, 3), compression="gzip")
+        backwards = f.create_dataset("backwards", shape=frames.shape, dtype=np.uint8, chunks=(2, 6, 5, 3),
+                                     compression="gzip")
+        for t in reversed(range(frames.shape[0])):
+            backwards[t] = frames[t]
+        f.create_dataset("next", data=nxt, chunks=(1, 6, 5, 3), compression="gzip")
+        f.create_dataset("next_wide", data=nxt.astype(np.int16))
+    runs: list[int] = []
+    real_pread = robomimic.os.pread
+    monkeypatch.setattr(robomimic.os, "pread", lambda fd, n, off: (runs.append(n), real_pread(fd, n, off))[1])
+    for driver in ("sec2", "core"):
+        with h5py.File(path, "r", driver=driver) as f:
+            for name in ("in_order", "in_threes", "backwards"):
+                runs.clear()
+                for tail, want in ((None, frames), (f["next"], np.concatenate([frames, nxt[-1:]])),
+                                   (f["next_wide"], np.concatenate([frames, nxt[-1:].astype(np.int16)]))):
+                    got = robomimic.read_dataset(f[name], tail)
+                    np.testing.assert_array_equal(got, want)
+                    assert got.dtype == want.dtype and got.shape == want.shape and got.flags.writeable, (driver, name)
+                if driver == "core":
+                    assert not runs, name  # no descriptor: read_direct_chunk
+                elif name == "backwards":
+                    assert len(runs) == 2 * 5, runs  # five chunks, each stored apart (two threaded reads)
+                else:
+                    assert len(runs) == 2, runs  # the whole dataset in one read, twice

@@ -11,6 +11,7 @@ after the last action: it is appended as a final row with no action (``terminal_
 from __future__ import annotations
 
 import json
+import os
 import re
 import zlib
 from collections.abc import Iterator, Sequence
@@ -384,15 +385,16 @@ class RobomimicSource(EpisodeSource):
         g = self._data[demo]
         opts = self.opts
         keys = self._obs_keys_for(demo, g)
-        final = opts.final_obs and "next_obs" in g and all(k in g["next_obs"] for k in keys) and bool(keys)
+        obs_g = g["obs"] if keys else None  # each group opened once
+        next_g = g["next_obs"] if keys and opts.final_obs and "next_obs" in g else None
+        final = next_g is not None and all(k in next_g for k in keys)
         if "ldp_terminal_obs" in g.attrs and not bool(np.asarray(g.attrs["ldp_terminal_obs"]).item()):
             final = False  # an ldp-data export of an episode without a final observation
         streams: dict[str, np.ndarray] = {}
         info: dict[str, StreamInfo] = {}
         for key in keys:
-            arr = read_dataset(g["obs"][key])
-            if final:
-                arr = np.concatenate([arr, g["next_obs"][key][-1:]], axis=0)
+            assert obs_g is not None
+            arr = read_dataset(obs_g[key], next_g[key] if final and next_g is not None else None)
             if key.endswith("_image"):
                 if opts.flip_images:
                     arr = arr[:, ::-1]
@@ -490,45 +492,55 @@ except ImportError:  # pragma: no cover - zlib-ng is installed with the package
     _inflate = zlib.decompress
     _InflateError = zlib.error
 _INFLATE_MIN_BYTES = 1 << 20  # smaller datasets: h5py's own read is as fast
-def read_dataset(ds: h5py.Dataset) -> np.ndarray:
-    """``ds[()]``, for a large gzip-only dataset chunked along its first axis read as raw chunks
-    (``read_direct_chunk``) and inflated with zlib-ng (:data:`_inflate`) on a few threads: h5py
-    inflates with zlib while holding the GIL, one chunk after another, which is most of an image
-    ingest's reading time (robomimic's image files and rollouts are gzip-chunked frame by frame).
-    zlib-ng inflates the same bytes to the same frames about twice as fast as zlib (84×84 renders:
-    ~41 against ~78 µs a frame). Anything else — other filters,
-    chunks split along other axes, missing chunks — is read by h5py as usual; the values are the
-    same either way."""
+def read_dataset(ds: h5py.Dataset, tail: h5py.Dataset | None = None) -> np.ndarray:
+    """``ds[()]`` — with ``tail``, ``ds[()]`` and then ``tail``'s last row (an episode's final
+    observation, from ``next_obs``). A large gzip-only dataset chunked along its first axis is
+    read as raw chunks (:func:`_raw_chunks`) and inflated with zlib-ng (:data:`_inflate`) on a
+    few threads straight into the result, the tail row placed after them: h5py inflates with
+    zlib while holding the GIL, one chunk after another, which is most of an image ingest's
+    reading time (robomimic's image files and rollouts are gzip-chunked frame by frame), and
+    joining the tail on would copy every frame again. zlib-ng inflates the same bytes to the
+    same frames about twice as fast as zlib (84×84 renders: ~41 against ~78 µs a frame).
+    Anything else — other filters, chunks split along other axes, missing chunks, a tail of
+    another dtype or row shape — is read by h5py as usual; the values are the same either way."""
+    out = _read_gzip_rows(ds, tail)
+    if out is not None:
+        return out
+    arr = ds[()]
+    return arr if tail is None else np.concatenate([arr, tail[-1:]], axis=0)  # type: ignore[no-any-return]
+
+
+def _read_gzip_rows(ds: h5py.Dataset, tail: h5py.Dataset | None) -> np.ndarray | None:
+    """:func:`read_dataset`'s threaded path, or None where it does not apply."""
     chunks = ds.chunks
     if (chunks is None or ds.nbytes < _INFLATE_MIN_BYTES or set(ds._filters) != {"gzip"} or ds.ndim < 1
             or tuple(chunks[1:]) != tuple(ds.shape[1:]) or ds.dtype.kind not in "biuf" or ds.dtype.byteorder == ">"):
-        return ds[()]  # type: ignore[no-any-return]
+        return None
+    if tail is not None and (tail.dtype != ds.dtype or tuple(tail.shape[1:]) != tuple(ds.shape[1:]) or not tail.shape[0]):
+        return None
     n, rows = int(ds.shape[0]), int(chunks[0])
+    count = -(-n // rows)
+    if ds.id.get_num_chunks() != count:
+        return None  # chunks never written (they read as the fill value)
+    raw = _raw_chunks(ds, count, rows)
+    if raw is None:
+        return None
     per_chunk = rows * int(np.prod(ds.shape[1:], dtype=np.int64)) * ds.dtype.itemsize
-    zeros = (0,) * (ds.ndim - 1)
-    if ds.id.get_num_chunks() != -(-n // rows):
-        return ds[()]  # chunks never written (they read as the fill value)
-    try:
-        raw = [ds.id.read_direct_chunk((i, *zeros)) for i in range(0, n, rows)]
-    except (KeyError, OSError, RuntimeError, ValueError):
-        return ds[()]
-    if any(mask for mask, _ in raw):
-        return ds[()]  # a chunk stored with its filter skipped
-
-    buf = bytearray(len(raw) * per_chunk)
-    view = memoryview(buf)
+    extra = 0 if tail is None else 1
+    buf = np.empty((max(count * rows, n + extra), *ds.shape[1:]), dtype=ds.dtype)
+    view = memoryview(buf).cast("B")
 
     def inflate(lo: int, hi: int) -> None:
         for k in range(lo, hi):
-            out = _inflate(raw[k][1])
-            if len(out) != per_chunk:
-                raise ValueError(f"chunk inflates to {len(out)} bytes, not {per_chunk}")
-            view[k * per_chunk : (k + 1) * per_chunk] = out
+            got = _inflate(raw[k])
+            if len(got) != per_chunk:
+                raise ValueError(f"chunk inflates to {len(got)} bytes, not {per_chunk}")
+            view[k * per_chunk : (k + 1) * per_chunk] = got
 
     # one share of consecutive chunks per thread, the calling thread taking the first (a task
     # per chunk would cost more in hand-offs than a frame takes to inflate)
-    threads = max(1, min(read_threads(), len(raw)))
-    cuts = [len(raw) * i // threads for i in range(threads + 1)]
+    threads = max(1, min(read_threads(), count))
+    cuts = [count * i // threads for i in range(threads + 1)]
     try:
         futures = [decode_pool().submit(inflate, cuts[i], cuts[i + 1]) for i in range(1, threads)]
         try:
@@ -538,5 +550,55 @@ def read_dataset(ds: h5py.Dataset) -> np.ndarray:
         if errors:
             raise errors[0]
     except (zlib.error, _InflateError, ValueError):
-        return ds[()]  # not what the filter pipeline says: let h5py read (and report) it
-    return np.frombuffer(buf, dtype=ds.dtype).reshape(-1, *ds.shape[1:])[:n]
+        return None  # not what the filter pipeline says: let h5py read (and report) it
+    if tail is not None:
+        buf[n] = tail[-1]  # after the chunks: the last one may inflate past row n (its padding)
+    return buf[: n + extra]
+
+
+def _raw_chunks(ds: h5py.Dataset, count: int, rows: int) -> list[Any] | None:
+    """The stored (still compressed) bytes of ``ds``'s ``count`` chunks, in order, or None if
+    one was stored with its filter skipped or cannot be read so. From a plain (``sec2``) file:
+    their places from one ``chunk_iter`` walk, then one ``pread`` of each run of chunks stored
+    back to back (frames written in order are: the whole dataset in one read), sliced without
+    copying; about half what a ``read_direct_chunk`` per chunk costs (~3.4 against ~7 µs)."""
+    zeros = (0,) * (ds.ndim - 1)
+    try:
+        fd = ds.file.id.get_vfd_handle() if ds.file.driver == "sec2" and hasattr(ds.id, "chunk_iter") else None
+    except (OSError, RuntimeError, ValueError):
+        fd = None
+    if isinstance(fd, int):
+        places: list[tuple[int, int, int, int]] = []
+        try:
+            ds.id.chunk_iter(lambda c: places.append((int(c.chunk_offset[0]), int(c.byte_offset), int(c.size),
+                                                      int(c.filter_mask))))
+        except (OSError, RuntimeError, ValueError):
+            places = []
+        places.sort()
+        if len(places) == count and all(p[0] == k * rows and p[3] == 0 for k, p in enumerate(places)):
+            out: list[Any] = []
+            k = 0
+            while k < count:  # a run of chunks stored back to back: one read
+                j, end = k + 1, places[k][1] + places[k][2]
+                while j < count and places[j][1] == end:
+                    end += places[j][2]
+                    j += 1
+                start = places[k][1]
+                try:
+                    blob = os.pread(fd, end - start, start)
+                except OSError:
+                    break
+                if len(blob) != end - start:
+                    break
+                whole = memoryview(blob)
+                out += [whole[p[1] - start : p[1] - start + p[2]] for p in places[k:j]]
+                k = j
+            else:
+                return out
+    try:
+        raw = [ds.id.read_direct_chunk((i, *zeros)) for i in range(0, count * rows, rows)]
+    except (KeyError, OSError, RuntimeError, ValueError):
+        return None
+    if any(mask for mask, _ in raw):
+        return None  # a chunk stored with its filter skipped
+    return [data for _, data in raw]
