@@ -164,9 +164,9 @@ def test_workers_hand_over_compressed_frames(files: list[Path], tmp_path: Path, 
         if w == 0:
             assert placed == []
     if workers == 3:
-        # a, into a new store: only its first episode comes raw (it makes the streams); the other
-        # workers wait for the writer's first word before compressing theirs (12, 9, 3, 10 steps
-        # and a final observation, both cameras)
+        # a, into a new store: only its first episode comes raw (the writer reads it and works out
+        # the streams' encodings from it; the workers start with them), the others compressed
+        # (12, 9, 3, 10 steps and a final observation, both cameras)
         assert placed[:first] == [13, 13, 10, 10, 4, 4, 11, 11]
         assert placed[first:] == [9] * 6  # b: 3 episodes of 8 steps and a final observation
     else:
@@ -315,10 +315,42 @@ def test_planned_frame_encodings_are_those_the_first_append_makes(files: list[Pa
         assert st.planned_frame_encodings(prepared.episode) == {}  # its streams exist now
 
 
+def test_the_writer_reads_a_new_store_s_first_episode_and_the_workers_the_rest(
+        files: list[Path], serial: tuple, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a new store with image streams, the writer reads the first file's first episode itself,
+    before the workers start, and they start with the encodings worked out from it: it reads
+    nothing else, no episode is read twice (the store is the serial one), and every other
+    episode comes compressed."""
+    from ldp_data.store import _direct
+
+    read: list[tuple[str, list[int]]] = []  # this process's reads: the worker processes' are their own
+    real = RobomimicSource.iter_episodes_at
+
+    def recording(self: RobomimicSource, positions: list[int]):  # type: ignore[no-untyped-def]
+        read.append((Path(self.path).name, list(positions)))
+        return real(self, positions)
+
+    placed: list[int] = []
+    place = _direct.DirectAppender._place
+
+    def counting(self: _direct.DirectAppender, chunks: tuple[bytes, ...], flush: bool) -> None:
+        placed.append(len(chunks))
+        place(self, chunks, flush)
+
+    monkeypatch.setattr(RobomimicSource, "iter_episodes_at", recording)
+    monkeypatch.setattr(_direct.DirectAppender, "_place", counting)
+    _ingest(files, tmp_path / "par.zarr", 2, fpc=1)
+    assert read == [(files[0].name, [0])]
+    assert len(placed) == 2 * 7  # the 7 episodes after the first, two cameras each
+    _ingest(files, tmp_path / "serial.zarr", 0, fpc=1)
+    assert _contents(tmp_path / "par.zarr") == _contents(tmp_path / "serial.zarr")
+
+
 def test_the_check_s_error_comes_before_a_worker_s(tmp_path: Path) -> None:
-    """On a new store the writer takes the workers' first episode before it checks the files. A
-    worker error met there (a corrupt frame of demo_0, which the check does not read) waits: the
-    check's own error (NaN actions in demo_1) is the one reported, as without workers."""
+    """On a new store the writer reads the first episode before it checks the files, or, where it
+    cannot, takes it from the workers. A worker error met there (a corrupt frame of demo_0, which
+    the check does not read) waits: the check's own error (NaN actions in demo_1) is the one
+    reported, as without workers."""
     bad = tmp_path / "bad.hdf5"
     write_robomimic(bad, n_demos=3, length=6, image_size=16, seed=4)
     with h5py.File(bad, "a") as f:

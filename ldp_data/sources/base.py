@@ -217,8 +217,9 @@ def ingest_sources(
     :func:`iter_factories` of a top-level class or ``functools.partial``). Each worker holds up
     to ``QUEUE_DEPTH`` + 1 episodes, or more while they hold under ``HOLD_BYTES`` (worker
     processes), so sources with very long episodes are best left inline. On a new store, worker
-    processes are told the streams' encodings from the first episode before the check
-    (:func:`_first_word`), so they compress while it runs.
+    processes start with the streams' encodings, worked out from the first episode, which this
+    thread reads before the check (:func:`_read_first`; else they are told them once a worker
+    has read it, :func:`_first_word`), so they compress while the check runs.
     Episodes are appended in source order whatever ``workers`` is, so the store is the same.
     ``workers=None``: :func:`auto_workers` of the files' episode count.
     """
@@ -240,12 +241,17 @@ def ingest_sources(
                 planned.append((len(src.episode_keys()), src.random_access))
         if workers is None:
             workers = auto_workers(sum(n for n, _ in planned))
+    ahead: list[Any] = []
     if workers >= 2:
-        early = prepared_episodes(list(sources), plan_tasks(planned, workers), workers, encodings)
+        tasks = plan_tasks(planned, workers)
+        if len(tasks) > 1 and tasks[0] == (0, [0]) and not store.frame_encodings():
+            ahead = _read_first(store, sources, guessed)
+            if ahead:
+                tasks = tasks[1:]  # the workers start with the encodings, and without this episode
+        early = prepared_episodes(list(sources), tasks, workers, encodings)
     with contextlib.closing(early) if early is not None else contextlib.nullcontext():  # stops the workers
-        ahead: list[Any] = []
         deferred: BaseException | None = None
-        if early is not None and not store.frame_encodings():
+        if early is not None and not store.frame_encodings() and not ahead:
             ahead, deferred = _first_word(store, early, guessed)
         checked: list[tuple[int, bool]] = []
         for i, make in enumerate(sources):  # validation pass: nothing is written until every file checks out
@@ -301,6 +307,34 @@ def start_early(sources: Sequence[Callable[[], EpisodeSource]], workers: int | N
         from ldp_data.sources._parallel import start_fork_server
 
         start_fork_server(sources)
+
+
+def _read_first(store: Store, sources: Sequence[Callable[[], EpisodeSource]], guessed: dict[str, Any]) -> list[Any]:
+    """On a new store, before the workers start: read the first file's first episode here and work out from
+    it the encodings the store's image streams will have (:meth:`Store.planned_frame_encodings`,
+    into ``guessed``), so the workers start with them and compress from their first episode.
+    Returns the feed's items for that episode (it, then its warnings), or ``[]`` — nothing to
+    plan (no image streams), or the episode cannot be read — where the workers read it and the
+    first word waits for it (:func:`_first_word`), so that an error is raised as before.
+
+    Measured on 60 real 84x84 Lift renders (6.8k steps, 2 cores): the encodings were known 0.34 s
+    after the start instead of 0.44 s, when a worker had read the episode (the writer idle till
+    then), and the workers never waited for them."""
+    from ldp_data.sources._parallel import start_fork_server
+    from ldp_data.store._prepare import prepare_episode
+
+    start_fork_server(sources)  # no wait: its start overlaps this read (a no-op if start_early ran)
+    try:
+        with sources[0]() as src:
+            prepared = prepare_episode(next(iter(src.iter_episodes_at([0]))))
+            warnings = src.warnings
+        planned = store.planned_frame_encodings(prepared.episode)
+    except Exception:  # noqa: BLE001 - read again by a worker, whose error comes after the check's
+        return []
+    if not planned:
+        return []
+    guessed.update(planned)
+    return [(0, prepared, []), (0, None, warnings)]
 
 
 def _first_word(store: Store, feed: Generator[Any, None, None], guessed: dict[str, Any]) -> tuple[list[Any], BaseException | None]:
