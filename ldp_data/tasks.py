@@ -145,17 +145,27 @@ TASK_ALIASES: dict[str, str] = {
 }
 
 
+def _spellings() -> dict[str, str]:
+    """Every spelling :func:`canonical_task` knows, lower-cased, to its task: a task's own name
+    first, then the simulator's env name (the first task's that has it), then the aliases."""
+    out = dict(TASK_ALIASES)
+    for spec in reversed(TASKS.values()):
+        out[spec.env_name.lower()] = spec.name
+    out.update({k: k for k in TASKS})
+    return out
+
+
+TASK_SPELLINGS: dict[str, str] = _spellings()
+"""What :func:`canonical_task` looks names up in: a plain dict, which ingest worker processes are
+handed (:func:`ldp_data.store._prepare.canonical_name`) instead of importing this module (its
+pydantic models cost ~0.12 s of each ingest's worker start)."""
+
+
 def canonical_task(name: str) -> str:
     """The one name a known task goes by in a store, for any spelling a source uses (``Lift``
     from robomimic files, ``lift`` from rollouts, ``PickPlaceCan``, ``sim_transfer_cube_scripted``);
     a name of no known task is returned as given."""
-    key = (name or "").strip().lower()
-    if key in TASKS:
-        return key
-    for spec in TASKS.values():
-        if spec.env_name.lower() == key:
-            return spec.name
-    return TASK_ALIASES.get(key, name)
+    return TASK_SPELLINGS.get((name or "").strip().lower(), name)
 
 
 def get_task(name: str) -> TaskSpec:

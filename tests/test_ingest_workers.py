@@ -246,14 +246,16 @@ def test_a_file_that_changes_between_the_plan_and_the_check_is_refused(files: li
 
 
 def test_a_worker_starts_without_zarr_or_the_store() -> None:
-    """What a worker process imports (the source, ``_prepare``, ``_parallel``) leaves zarr and the
-    store out: ~0.4 s of CPU less before each ingest's first episode. Worker processes come from
-    a fork server that has imported them once."""
+    """What a worker process imports (the source, ``_prepare``, ``_parallel``) leaves zarr, the
+    store and the task registry (pydantic) out: ~0.4 s and ~0.12 s of CPU less before each
+    ingest's first episode. Worker processes come from a fork server that has imported them
+    once; task names come with their tasks."""
     import subprocess
     import sys
 
-    code = ("import sys, ldp_data.sources.robomimic, ldp_data.store._prepare, ldp_data.sources._parallel as p, ldp_data.tasks\n"
-            "bad = sorted(m for m in sys.modules if m == 'zarr' or m.startswith(('zarr.', 'ldp_data.store.store', 'ldp_data.models')))\n"
+    code = ("import sys, ldp_data.sources.robomimic, ldp_data.store._prepare, ldp_data.sources._parallel as p\n"
+            "bad = sorted(m for m in sys.modules if m in ('zarr', 'pydantic', 'ldp_data.tasks')\n"
+            "             or m.startswith(('zarr.', 'pydantic.', 'ldp_data.store.store', 'ldp_data.models')))\n"
             "print(bad)\n"
             "import functools\n"
             "from ldp_data.sources.robomimic import RobomimicSource\n"
@@ -446,3 +448,21 @@ def test_workers_end_when_the_writer_is_killed(files: list[Path], tmp_path: Path
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_workers_name_tasks_as_the_registry_does() -> None:
+    """A worker names an episode's task from the spellings it is handed, as
+    :func:`~ldp_data.tasks.canonical_task` does: every known spelling in any case, and an
+    unknown name kept as given."""
+    from ldp_data.episode import Episode
+    from ldp_data.store._prepare import canonical_name, prepare_episode
+    from ldp_data.tasks import TASK_ALIASES, TASK_SPELLINGS, TASKS, canonical_task
+
+    names = [*TASKS, *(s.env_name for s in TASKS.values()), *TASK_ALIASES, "Unknown Task", "", " Lift "]
+    for name in names + [n.upper() for n in names]:
+        assert canonical_name(name, TASK_SPELLINGS) == canonical_task(name), name
+    ep = Episode(streams={"action": np.zeros((3, 2), np.float32)}, source_kind="robomimic", source_uri="f.hdf5",
+                 source_key="data/demo_0", task="PickPlaceCan")
+    for spellings in (TASK_SPELLINGS, None):
+        got = prepare_episode(ep, None, spellings).episode
+        assert got.task == "can" and got.attrs["source_task"] == "PickPlaceCan"

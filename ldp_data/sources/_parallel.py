@@ -123,11 +123,13 @@ class _Gate:
 
 def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[Task], out: Any,
              stop: Any, encodings: Callable[[], dict[str, FrameEncoding]] | None = None,
-             gate: _Gate | None = None) -> None:
+             gate: _Gate | None = None, spellings: dict[str, str] | None = None) -> None:
     """Run ``tasks`` in order; put ``("ep", PreparedEpisode)`` items, then ``("end", warnings)``
     per task; on an error ``("error", packed)`` and return. ``encodings()``: the writer's frame
     encodings as last heard, to compress with (:func:`~ldp_data.store.store.prepare_episode`).
-    ``gate``: how far ahead to run (else ``out``'s own bound)."""
+    ``gate``: how far ahead to run (else ``out``'s own bound). ``spellings``: the task names
+    (:data:`ldp_data.tasks.TASK_SPELLINGS`, handed to worker processes so they need not import
+    the task registry)."""
     from ldp_data.store._prepare import prepare_episode
 
     def put(item: Any) -> bool:
@@ -149,7 +151,7 @@ def _produce(factories: Sequence[Callable[[], EpisodeSource]], tasks: Sequence[T
                 src, current = factories[s](), s
             it = src.iter_episodes() if positions is None else src.iter_episodes_at(positions)
             for ep in it:
-                prepared = prepare_episode(ep, encodings)
+                prepared = prepare_episode(ep, encodings, spellings)
                 if gate is not None and not gate.enter(held_bytes(prepared), stop):
                     return
                 if not put(("ep", prepared)):
@@ -207,7 +209,7 @@ def _context(factories: Sequence[Callable[[], EpisodeSource]]) -> Any:
     if "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
-    modules = ["__main__", "ldp_data.store._prepare", "ldp_data.tasks", __name__]
+    modules = ["__main__", "ldp_data.store._prepare", __name__]  # not ldp_data.tasks: its names come with the tasks
     for f in factories:
         mod = getattr(getattr(f, "func", f), "__module__", None)
         if isinstance(mod, str) and mod not in modules:
@@ -233,10 +235,11 @@ def _exit_with_the_writer() -> None:
 
 
 def _process_main(factories: bytes, tasks: list[Task], out: Any, stop: Any, gate: _Gate, inbox: Any = None,
-                  first: dict[str, FrameEncoding] | None = None, first_task: bool = False) -> None:
+                  first: dict[str, FrameEncoding] | None = None, first_task: bool = False,
+                  spellings: dict[str, str] | None = None) -> None:
     _exit_with_the_writer()
     heard = _Heard(inbox, first or {}, stop, first_task) if inbox is not None else None
-    _produce(pickle.loads(factories), tasks, out, stop, heard, gate)
+    _produce(pickle.loads(factories), tasks, out, stop, heard, gate, spellings)
     if stop.is_set():  # the writer stopped listening: exit without flushing what it will not read
         out.cancel_join_thread()
 
@@ -302,13 +305,15 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
         except Exception as exc:  # noqa: BLE001
             raise ConfigError(f"--workers {workers}: the sources cannot be handed to worker processes "
                               f"({type(exc).__name__}: {exc}); use --workers 1") from None
+        from ldp_data.tasks import TASK_SPELLINGS
+
         ctx = _context(factories)
         stop = ctx.Event()
         queues = [ctx.Queue() for _ in range(n)]  # bounded by the gates
         gates = [_Gate(ctx) for _ in range(n)]
         inboxes = [ctx.Queue() for _ in range(n)] if encodings is not None else [None] * n
         procs = [ctx.Process(target=_process_main, args=(blob, tasks[w::n], queues[w], stop, gates[w], inboxes[w],
-                                                         heard, w == 0),
+                                                         heard, w == 0, TASK_SPELLINGS),
                              name=f"ldp-ingest-{w}", daemon=True) for w in range(n)]
     for p in procs:
         p.start()

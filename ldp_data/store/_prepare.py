@@ -8,7 +8,7 @@ Kept apart from the store (no zarr, no store records) so a worker process starts
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 from ldp_data.episode import Episode
@@ -26,7 +26,7 @@ class PreparedEpisode:
 
 
 def prepare_episode(ep: Episode, encodings: dict[str, FrameEncoding] | Callable[[], dict[str, FrameEncoding]] | None = None,
-                    ) -> PreparedEpisode:
+                    spellings: Mapping[str, str] | None = None) -> PreparedEpisode:
     """What :meth:`Store.append_episode` does before it touches the store — canonical task name,
     zero-width streams dropped, :meth:`Episode.validate`, the content hash — so an ingest worker
     can do it beside the writer. Raises what ``append_episode`` would.
@@ -36,8 +36,9 @@ def prepare_episode(ep: Episode, encodings: dict[str, FrameEncoding] | Callable[
     and the writer only places them. A stream whose dtype or row shape differs stays raw (the
     writer then casts or refuses it as it would), as do all of an episode with nothing else.
     A callable ``encodings`` is asked only once the episode is checked and hashed (a worker may
-    wait there for the writer's first encodings)."""
-    ep = _with_canonical_task(ep.without_empty_streams())
+    wait there for the writer's first encodings). ``spellings``: :data:`ldp_data.tasks.TASK_SPELLINGS`,
+    handed to a worker so it need not import the task registry (looked up there if None)."""
+    ep = _with_canonical_task(ep.without_empty_streams(), spellings)
     ep.validate()
     digest = ep.content_hash()
     if callable(encodings):
@@ -52,11 +53,18 @@ def prepare_episode(ep: Episode, encodings: dict[str, FrameEncoding] | Callable[
     return PreparedEpisode(rest, digest, encoded)
 
 
-def _with_canonical_task(ep: Episode) -> Episode:
-    """The episode under its task's canonical name; the source's spelling kept in ``source_task``."""
-    from ldp_data.tasks import canonical_task
+def canonical_name(name: str, spellings: Mapping[str, str]) -> str:
+    """``name``'s task in ``spellings`` (lower-cased spellings to task names), compared without
+    case or surrounding space; a name it lacks is returned as given."""
+    return spellings.get((name or "").strip().lower(), name)
 
-    name = canonical_task(ep.task)
+
+def _with_canonical_task(ep: Episode, spellings: Mapping[str, str] | None = None) -> Episode:
+    """The episode under its task's canonical name; the source's spelling kept in ``source_task``."""
+    if spellings is None:
+        from ldp_data.tasks import TASK_SPELLINGS as spellings
+
+    name = canonical_name(ep.task, spellings)
     if name == ep.task:
         return ep
     return dataclasses.replace(ep, task=name, attrs={**ep.attrs, "source_task": ep.task})
