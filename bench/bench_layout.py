@@ -3,6 +3,8 @@
     .venv/bin/python bench/bench_layout.py --source lift_84.hdf5      # a robomimic file with images
     .venv/bin/python bench/bench_layout.py --episodes 60               # render one first (robosuite)
     .venv/bin/python bench/bench_layout.py --smoke                     # CI: seconds, figures mean nothing
+    .venv/bin/python bench/bench_layout.py --source F --parts stores --only-default \
+        --baseline-tree CHECKOUT                                       # before / after in the same rounds
 
 Without ``--source`` it renders ``--episodes`` scripted-noisy Lift rollouts (84x84, agentview +
 robot0_eye_in_hand, horizon 150) into ``bench/out/`` with the project's own ``rollout`` command.
@@ -20,7 +22,9 @@ Three parts, every figure a ratio to a baseline measured in the same run:
    process for its peak RSS): store size vs the PNG total of all frames, ingest steps/s vs a
    floor — h5py read of every demo plus zstd-3 of every frame on one thread, nothing written —
    random single steps (both cameras) and random 9-step windows (both cameras) through the
-   ``Store`` API, and a check that plain zarr-python reads the frames back bit-exact.
+   ``Store`` API, and a check that plain zarr-python reads the frames back bit-exact. With
+   ``--baseline-tree`` (a checkout of older code), its default ingest runs in the same rounds
+   and the median of the per-round ratios, now / then, is printed.
 3. **Peak RSS at two file sizes** (``--rss``): the source and a 3x copy of its demos, ingested
    with the default layout and workers: memory must not grow with the file.
 
@@ -305,7 +309,7 @@ def floor_child(src: str) -> None:
 
 
 def ingest_child(srcs: list[str], store: str, layout: dict) -> None:
-    sys.path.insert(0, str(ROOT))
+    sys.path.insert(0, os.environ.get("LDP_BENCH_TREE", str(ROOT)))  # the code under test (--baseline-tree)
     from ldp_data.sources.base import ingest_sources, iter_factories, start_early
     from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
     from ldp_data.store import Store
@@ -358,8 +362,9 @@ class _DescendantRss:
         self._thread.join()
 
 
-def child(args: list[str]) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+def child(args: list[str], tree: str | None = None) -> dict:
+    """Run this script's ``args`` part in a fresh process, with the ldp-data of ``tree`` (default: this one)."""
+    env = dict(os.environ, PYTHONPATH=tree or str(ROOT), LDP_BENCH_TREE=tree or str(ROOT))
     proc = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True, cwd=ROOT, env=env)
     if proc.returncode:
         raise SystemExit(proc.stderr[-3000:])
@@ -441,6 +446,8 @@ def main() -> None:
     ap.add_argument("--workers", type=_workers_arg, nargs="+", default=[None, 0, 1, 2],
                     help="ingest workers to compare (default layout); 'auto' is the CLI's default (auto_workers)")
     ap.add_argument("--only-default", action="store_true", help="stores part: the default layout only (floor and workers)")
+    ap.add_argument("--baseline-tree", type=Path, help="stores part: also ingest with the ldp-data of this checkout "
+                    "(older code), in the same rounds, and print the per-round ratio")
     ap.add_argument("--json", action="store_true", help="print every figure as one JSON object on stdout")
     ap.add_argument("--smoke", action="store_true", help="tiny synthetic sizes that finish in seconds, so CI can check the script still runs (the figures mean nothing)")
     args = ap.parse_args()
@@ -498,6 +505,9 @@ def main() -> None:
         first = next(iter(layouts))
         jobs = [("floor", None)] + [(name if w is None else f"{name} | workers {w}", {**lay, "workers": w})
                                     for name, lay in layouts.items() for w in (args.workers if name == first else [None])]
+        baseline = "baseline tree, default" if args.baseline_tree else None
+        if baseline:
+            jobs.insert(2, (baseline, {**layouts[first], "workers": None, "tree": str(args.baseline_tree.resolve())}))
         runs = {name: [] for name, _ in jobs}
         for rep in range(args.reps):
             for name, lay in jobs[rep % len(jobs):] + jobs[: rep % len(jobs)]:
@@ -506,10 +516,11 @@ def main() -> None:
                     continue
                 store = OUT / f"layout_{abs(hash(name))}.zarr"
                 shutil.rmtree(store, ignore_errors=True)
-                r = child(["_ingest", json.dumps(lay), str(store), str(src)])
+                tree = lay.get("tree")
+                r = child(["_ingest", json.dumps({k: v for k, v in lay.items() if k != "tree"}), str(store), str(src)], tree)
                 r["image_mb"] = image_bytes(store) / 1e6
                 r["store_mb"] = dir_size(store) / 1e6
-                if lay.get("workers") is None:  # the default: reads do not depend on the workers (same bytes)
+                if lay.get("workers") is None and tree is None:  # reads do not depend on the workers (same bytes)
                     r["step_rate"], r["window_rate"] = read_times(store, cams, rng, args.reads)
                     if rep == 0:
                         r["zarr_bit_exact"] = zarr_reads_back(store, src, cams)
@@ -545,6 +556,11 @@ def main() -> None:
                          f" / {r['windows_per_s'] / b['windows_per_s']:.2f}x)")
             say(f"{name:<32} {r['steps_per_s']:11,.0f} {r['vs_floor']:8.2f} {r['peak_rss_mb']:7.0f} {r['image_mb']:9.1f} "
                 f"{r['vs_png']:7.2f} {reads}")
+        if baseline:
+            pairs = [a["steps"] / a["seconds"] / (b["steps"] / b["seconds"]) for a, b in zip(runs[first], runs[baseline], strict=True)]
+            table[first]["vs_baseline"] = statistics.median(pairs)
+            say(f"{first} now / baseline tree, per round: {', '.join(f'{x:.2f}' for x in pairs)}; "
+                f"median {table[first]['vs_baseline']:.2f}x")
         result["stores"] = {"png_mb": png_bytes / 1e6, "png_frames": n_png, "layouts": table}
 
     if "rss" in parts:
