@@ -317,9 +317,9 @@ def _read_first(store: Store, sources: Sequence[Callable[[], EpisodeSource]], gu
     plan (no image streams), or the episode cannot be read — where the workers read it and the
     first word waits for it (:func:`_first_word`), so that an error is raised as before.
 
-    Measured on 60 real 84x84 Lift renders (6.8k steps, 2 cores): the encodings were known 0.34 s
-    after the start instead of 0.44 s, when a worker had read the episode (the writer idle till
-    then), and the workers never waited for them."""
+    Measured on 60 real 84x84 Lift renders (6.8k steps, 2 cores): the encodings were known
+    0.38-0.40 s after the start instead of 0.42-0.61 s, when a worker had read the episode (the
+    writer idle till then), and the workers never waited for them."""
     from ldp_data.sources._parallel import start_fork_server
     from ldp_data.store._prepare import prepare_episode
 
