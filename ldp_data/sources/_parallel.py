@@ -169,8 +169,9 @@ class _Heard:
     """A worker process's view of the writer's frame encodings: the latest it was sent.
 
     On a store that has none yet (a new one), the writer works them out from the first episode
-    (:meth:`~ldp_data.store.store.Store.planned_frame_encodings`) and sends them, or an empty set,
-    once it has heard back from its first task.
+    (:meth:`~ldp_data.store.store.Store.planned_frame_encodings`): usually it has read that
+    episode itself and the workers start with them (``first``; ``base._read_first``), else it
+    sends them, or an empty set, once it has heard back from its first task.
     A worker other than that task's waits for this first word before it compresses (its episode
     already read, checked and hashed): left raw, the episode would cost the writer its
     compression, ~6x the append of one that came compressed."""
