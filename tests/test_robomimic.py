@@ -285,3 +285,13 @@ def test_gzip_chunks_read_with_a_tail_row_out_of_order_and_without_a_file_descri
                     assert len(runs) == 2 * 5, runs  # five chunks, each stored apart (two threaded reads)
                 else:
                     assert len(runs) == 2, runs  # the whole dataset in one read, twice
+    # a user block before the HDF5 data: chunk_iter's offsets are from the file's start
+    with h5py.File(tmp_path / "ub.hdf5", "w", userblock_size=1024) as f:
+        f.create_dataset("x", data=frames, chunks=(1, 6, 5, 3), compression="gzip")
+    runs.clear()
+    with h5py.File(tmp_path / "ub.hdf5", "r") as f:
+        np.testing.assert_array_equal(robomimic.read_dataset(f["x"]), frames)
+        raw = robomimic._raw_chunks(f["x"], frames.shape[0], 1)
+        assert raw is not None and [bytes(c) for c in raw] == [f["x"].id.read_direct_chunk((t, 0, 0, 0))[1]
+                                                               for t in range(frames.shape[0])]
+    assert len(runs) == 2, runs
