@@ -269,3 +269,34 @@ def test_dictionary_kept_only_where_it_pays(tmp_path: Path) -> None:
     assert dictionary_pays(eps[0].streams[IMG], 3) and not dictionary_pays(eps[0].streams["obs/wrist_image"], 3)
     assert dictionary_pays(None, 3) and dictionary_pays(eps[0].streams["obs/wrist_image"][:8], 3)  # nothing to try
     assert 0 < MIN_GAIN < 1
+
+
+def test_nodes_are_those_zarr_writes(tmp_path: Path) -> None:
+    """A new store's empty groups and arrays, written straight as their zarr.json
+    (``NodeWriter``, what ``Store.create`` uses), are byte for byte the files zarr-python's own
+    ``create_group`` / ``create_array`` write for them; and a store created so reads, takes an
+    episode and opens in plain zarr-python."""
+    import zarr
+
+    from ldp_data.store._nodes import NodeWriter
+    from ldp_data.store.store import empty_nodes
+
+    by_zarr, direct = tmp_path / "by_zarr", tmp_path / "direct"
+    empty_nodes(zarr.open_group(str(by_zarr), mode="a", zarr_format=3))
+    zarr.open_group(str(direct), mode="a", zarr_format=3)
+    empty_nodes(NodeWriter(direct))
+
+    def files(root: Path) -> dict[str, bytes]:
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    want = files(by_zarr)
+    assert len(want) >= 50 and files(direct) == want
+    with pytest.raises(ValueError, match="empty arrays only"):
+        NodeWriter(direct).create_array("x", shape=(3,), dtype=np.int64, chunks=(4,), fill_value=0)
+
+    with Store.create(tmp_path / "s.zarr") as st:
+        st.append_episode(make_episode(5, seed=1))
+    with Store.open(tmp_path / "s.zarr") as st:
+        assert st.n_episodes == 1 and st.episodes()[0].length == 5
+    root = zarr.open_group(str(tmp_path / "s.zarr"), mode="r")
+    assert root["meta/episodes/length"][:].tolist() == [5]

@@ -20,6 +20,7 @@ import zarr
 
 from ldp_data.models import EpisodeRecord
 from ldp_data.store import _extra
+from ldp_data.store._nodes import NodeWriter
 from ldp_data.store._text import TextColumn, create_text_column, read_concurrently
 
 ROW_CHUNK = 1024
@@ -59,7 +60,7 @@ def _tri_out(v: int) -> bool | None:
     return None if v < 0 else bool(v)
 
 
-def create_columns(group: zarr.Group) -> None:
+def create_columns(group: zarr.Group | NodeWriter) -> None:
     for name, (dtype, fill) in COLUMNS.items():
         if dtype == "str":
             create_text_column(group, name, "json" if name in JSON_COLUMNS else "text")

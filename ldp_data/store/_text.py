@@ -27,6 +27,7 @@ from zarr.core.sync import sync
 from ldp_data.errors import StoreError
 from ldp_data.models import TextColumnAttrs
 from ldp_data.store._direct import DirectAppender, supported
+from ldp_data.store._nodes import NodeWriter
 
 TEXT_ATTR = "ldp_data_text"
 BYTES_CHUNK = 65536  # bytes per chunk: an append rewrites (at most) one such chunk
@@ -43,7 +44,7 @@ ARRAYS: dict[str, dict[str, Any]] = {
 }
 
 
-def create_text_column(parent: zarr.Group, name: str, values: str) -> None:
+def create_text_column(parent: zarr.Group | NodeWriter, name: str, values: str) -> None:
     group = parent.create_group(name, attributes=group_attributes(values))
     for child, kw in ARRAYS.items():
         group.create_array(child, **kw)

@@ -62,6 +62,7 @@ from ldp_data.store import _read
 from ldp_data.store._direct import DirectAppender, DirectReader, EncodedRows, FrameEncoding, supported
 from ldp_data.store._extra import SCORE_PREFIX, column_attrs, drop_column, is_extra, write_column
 from ldp_data.store._lock import WriterLock
+from ldp_data.store._nodes import NodeWriter
 from ldp_data.store._prepare import PreparedEpisode, prepare_episode
 from ldp_data.store._table import FLUSH_EVERY, Table, create_columns
 from ldp_data.store._text import TextColumn, create_text_column
@@ -150,6 +151,17 @@ class AppendResult:
     duplicate_of: int | None = None
 
 
+def empty_nodes(root: zarr.Group | NodeWriter) -> None:
+    """The groups and arrays of a new, empty store, under ``root`` (a zarr group, or a
+    :class:`NodeWriter` on one, which :meth:`Store.create` uses: the same files, faster)."""
+    data = root.create_group("data")
+    data.create_array("action_valid", shape=(0,), dtype=bool, chunks=(LOWDIM_CHUNK,), fill_value=False)
+    meta = root.create_group("meta")
+    meta.create_array("episode_ends", shape=(0,), dtype=np.int64, chunks=(LOWDIM_CHUNK,), fill_value=0)
+    create_text_column(meta, "provenance", "json")
+    create_columns(meta.create_group("episodes"))
+
+
 class Store:
     """Front object over a store directory. Open with :meth:`open`, :meth:`create` or
     :meth:`open_or_create`; use as a context manager to release the writer lock."""
@@ -226,12 +238,7 @@ class Store:
         lock.acquire(command)
         try:
             root = zarr.open_group(str(tmp), mode="a", zarr_format=3)
-            data = root.create_group("data")
-            data.create_array("action_valid", shape=(0,), dtype=bool, chunks=(LOWDIM_CHUNK,), fill_value=False)
-            meta = root.create_group("meta")
-            meta.create_array("episode_ends", shape=(0,), dtype=np.int64, chunks=(LOWDIM_CHUNK,), fill_value=0)
-            create_text_column(meta, "provenance", "json")
-            create_columns(meta.create_group("episodes"))
+            empty_nodes(NodeWriter(tmp))  # their zarr.json as zarr writes them, without its ~2 ms each
             info = StoreInfo(created=_now(), tool_version=__version__, image_codec=image_codec,
                              frames_per_chunk=frames_per_chunk, steps_per_shard=steps_per_shard)
             info.streams["action_valid"] = StreamSpec(dtype="bool", shape=[], kind="mask", codec="zstd:3")

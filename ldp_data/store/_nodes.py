@@ -1,0 +1,81 @@
+"""Empty zarr v3 groups and arrays written straight as their ``zarr.json``, for a new store.
+
+A new store has ~50 nodes (its episode table alone: 8 plain columns and 11 text columns of a
+group and two arrays each). zarr-python spends ~2 ms of CPU on each ``create_array`` (its
+metadata checks, its event loop): ~0.2 s before a new store takes its first episode, on the
+critical path of every ingest into one. :class:`NodeWriter` writes the same files: each distinct
+node's ``zarr.json`` is made once per process by zarr-python itself, into memory
+(:func:`_array_json`, :func:`_group_json`), then copied to every node that has it. So the bytes
+are zarr-python's, whatever its version writes (``test_nodes_are_those_zarr_writes``).
+
+It has the two methods of :class:`zarr.Group` that creating a store's nodes uses, so the code
+that lays out the table (``create_columns``, ``create_text_column``) takes either.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+class NodeWriter:
+    """A zarr v3 group on local disk (its ``zarr.json`` already written) that new empty child
+    groups and arrays are written into directly."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+
+    def create_group(self, name: str, *, attributes: dict[str, Any] | None = None) -> NodeWriter:
+        node = self.path / name
+        node.mkdir()
+        (node / "zarr.json").write_bytes(_group_json(json.dumps(attributes or {})))
+        return NodeWriter(node)
+
+    def create_array(self, name: str, *, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...],
+                     fill_value: Any) -> None:
+        """An empty array (no chunk written) as ``zarr.Group.create_array`` makes it with these
+        arguments and zarr's default codecs."""
+        if 0 not in shape:
+            raise ValueError(f"{name}: NodeWriter writes empty arrays only, got shape {shape}")
+        node = self.path / name
+        node.mkdir()
+        fill = fill_value.item() if isinstance(fill_value, np.generic) else fill_value
+        (node / "zarr.json").write_bytes(_array_json(tuple(shape), np.dtype(dtype).str, tuple(chunks), fill,
+                                                     type(fill).__name__))
+
+
+@functools.lru_cache(maxsize=64)
+def _array_json(shape: tuple[int, ...], dtype: str, chunks: tuple[int, ...], fill_value: Any, fill_type: str) -> bytes:
+    """The ``zarr.json`` zarr-python writes for an empty array of these (made once, in memory;
+    ``fill_type`` keeps ``False`` and ``0`` apart in the cache)."""
+    import zarr
+    from zarr.storage import MemoryStore
+
+    store = MemoryStore()
+    zarr.create_array(store, shape=shape, dtype=np.dtype(dtype), chunks=chunks, fill_value=fill_value, zarr_format=3)
+    return _read(store)
+
+
+@functools.lru_cache(maxsize=64)
+def _group_json(attributes: str) -> bytes:
+    """The ``zarr.json`` zarr-python writes for a group with these attributes (JSON text)."""
+    import zarr
+    from zarr.storage import MemoryStore
+
+    store = MemoryStore()
+    zarr.open_group(store, mode="w", zarr_format=3, attributes=json.loads(attributes))
+    return _read(store)
+
+
+def _read(store: Any) -> bytes:
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.sync import sync
+
+    buf = sync(store.get("zarr.json", prototype=default_buffer_prototype()))
+    if buf is None:  # pragma: no cover - zarr wrote no metadata: nothing to copy
+        raise RuntimeError("zarr-python wrote no zarr.json for a new node")
+    return bytes(buf.to_bytes())
