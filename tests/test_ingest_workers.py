@@ -466,3 +466,30 @@ def test_workers_name_tasks_as_the_registry_does() -> None:
     for spellings in (TASK_SPELLINGS, None):
         got = prepare_episode(ep, None, spellings).episode
         assert got.task == "can" and got.attrs["source_task"] == "PickPlaceCan"
+
+
+def test_worker_processes_start_beside_the_writer() -> None:
+    """Worker processes are started on a thread (the fork server may still be importing), so
+    the writer goes on at once; waiting for them raises what starting one raised, unless told
+    not to (the ingest's clean-up), and a worker never started is not waited on."""
+    import threading
+
+    from ldp_data.sources._parallel import _start
+
+    class Proc:
+        def __init__(self, fail: bool) -> None:
+            self.fail, self.ident, self.thread = fail, None, None
+
+        def start(self) -> None:
+            self.thread = threading.current_thread()
+            if self.fail:
+                raise OSError("fork server gone")
+            self.ident = 1
+
+    ok, bad, never = Proc(False), Proc(True), Proc(False)
+    wait = _start([ok, bad, never])
+    with pytest.raises(OSError, match="fork server gone"):
+        wait()
+    wait(raise_error=False)
+    assert ok.ident == 1 and ok.thread is not threading.current_thread()
+    assert bad.ident is None and never.thread is None  # the ones after a failure are not started
