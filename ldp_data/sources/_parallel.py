@@ -277,7 +277,7 @@ def _start(procs: Sequence[Any]) -> Callable[..., None]:
     """Start ``procs`` on a thread; returns what waits for that (and raises what starting them
     raised, unless told not to). A process from the fork server starts only once the server has
     imported what the workers need (~0.25 s after it was asked to start): the writer checks the
-    files meanwhile instead of waiting (measured on 60 real renders: the check began ~0.08 s
+    files meanwhile instead of waiting (measured on 60 real renders: the check began 0.06-0.14 s
     sooner)."""
     errors: list[BaseException] = []
 
