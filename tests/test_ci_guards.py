@@ -82,3 +82,20 @@ def test_benchmark_runs_at_smoke_size(name: str, tmp_path: Path) -> None:
     assert proc.returncode == 0, f"bench/{name} --smoke failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
     assert proc.stdout.strip(), f"bench/{name} --smoke printed nothing"
     assert not list(tmp_path.iterdir()), "a benchmark left files in its working directory"
+
+
+@pytest.mark.slow
+def test_bench_layout_compares_with_a_baseline_tree(tmp_path: Path) -> None:
+    """``bench_layout.py --baseline-tree`` ingests with that checkout's ldp-data in the same
+    rounds and reports the per-round ratio (here the baseline is this tree itself)."""
+    import json
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_layout.py"), "--smoke", "--parts", "stores",
+                           "--only-default", "--workers", "auto", "--reps", "2", "--baseline-tree", str(ROOT), "--json"],
+                          capture_output=True, text=True, cwd=tmp_path, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    layouts = json.loads(proc.stdout)["stores"]["layouts"]
+    default = next(name for name in layouts if name.startswith("default"))
+    assert layouts[default]["vs_baseline"] > 0 and layouts["baseline tree, default"]["steps_per_s"] > 0
+    assert "now / baseline tree, per round" in proc.stderr and not list(tmp_path.iterdir())
