@@ -309,7 +309,6 @@ def floor_child(src: str) -> None:
 
 
 def ingest_child(srcs: list[str], store: str, layout: dict) -> None:
-    sys.path.insert(0, os.environ.get("LDP_BENCH_TREE", str(ROOT)))  # the code under test (--baseline-tree)
     from ldp_data.sources.base import ingest_sources, iter_factories, start_early
     from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
     from ldp_data.store import Store
@@ -363,8 +362,9 @@ class _DescendantRss:
 
 
 def child(args: list[str], tree: str | None = None) -> dict:
-    """Run this script's ``args`` part in a fresh process, with the ldp-data of ``tree`` (default: this one)."""
-    env = dict(os.environ, PYTHONPATH=tree or str(ROOT), LDP_BENCH_TREE=tree or str(ROOT))
+    """Run this script's ``args`` part in a fresh process, with the ldp-data of ``tree`` (default:
+    this one) first on its path."""
+    env = dict(os.environ, PYTHONPATH=tree or str(ROOT))
     proc = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True, cwd=ROOT, env=env)
     if proc.returncode:
         raise SystemExit(proc.stderr[-3000:])

@@ -17,6 +17,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ldp_data.errors import ConfigError
+from ldp_data.store._prepare import canonical_name
 
 
 class ObsKey(BaseModel):
@@ -165,7 +166,7 @@ def canonical_task(name: str) -> str:
     """The one name a known task goes by in a store, for any spelling a source uses (``Lift``
     from robomimic files, ``lift`` from rollouts, ``PickPlaceCan``, ``sim_transfer_cube_scripted``);
     a name of no known task is returned as given."""
-    return TASK_SPELLINGS.get((name or "").strip().lower(), name)
+    return canonical_name(name, TASK_SPELLINGS)
 
 
 def get_task(name: str) -> TaskSpec:

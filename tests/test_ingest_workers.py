@@ -147,16 +147,7 @@ def test_workers_hand_over_compressed_frames(files: list[Path], tmp_path: Path, 
     serial ingest, and frames read back equal the source's: into a new store (where the first
     episode comes raw: it makes the streams) and into one that has the streams (where every
     episode comes compressed)."""
-    from ldp_data.store import _direct
-
-    placed: list[int] = []
-    place = _direct.DirectAppender._place
-
-    def counting(self: _direct.DirectAppender, chunks: tuple[bytes, ...], flush: bool) -> None:
-        placed.append(len(chunks))
-        place(self, chunks, flush)
-
-    monkeypatch.setattr(_direct.DirectAppender, "_place", counting)
+    placed = _count_placed(monkeypatch)
     for name, w in (("serial.zarr", 0), ("par.zarr", workers)):
         _ingest(files[:1], tmp_path / name, w, fpc=1, steps_per_shard=16)  # shards fill mid-episode
         first = len(placed)
@@ -182,6 +173,22 @@ def test_workers_hand_over_compressed_frames(files: list[Path], tmp_path: Path, 
             want_frames = np.concatenate([f["data"][demo]["obs"]["robot0_eye_in_hand_image"][()],
                                           f["data"][demo]["next_obs"]["robot0_eye_in_hand_image"][-1:]])
             assert np.array_equal(got, want_frames)
+
+
+def _count_placed(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The sizes of the runs of finished chunks the writer places as they came (compressed by a
+    worker), in order, recorded as they are placed."""
+    from ldp_data.store import _direct
+
+    placed: list[int] = []
+    place = _direct.DirectAppender._place
+
+    def counting(self: _direct.DirectAppender, chunks: tuple[bytes, ...], flush: bool) -> None:
+        placed.append(len(chunks))
+        place(self, chunks, flush)
+
+    monkeypatch.setattr(_direct.DirectAppender, "_place", counting)
+    return placed
 
 
 def _ingest_more(files: list[Path], store: Path, workers: int) -> dict:
@@ -323,7 +330,6 @@ def test_the_writer_reads_a_new_store_s_first_episode_and_the_workers_the_rest(
     before the workers start, and they start with the encodings worked out from it: it reads
     nothing else, no episode is read twice (the store is the serial one), and every other
     episode comes compressed."""
-    from ldp_data.store import _direct
 
     read: list[tuple[str, list[int]]] = []  # this process's reads: the worker processes' are their own
     real = RobomimicSource.iter_episodes_at
@@ -332,15 +338,8 @@ def test_the_writer_reads_a_new_store_s_first_episode_and_the_workers_the_rest(
         read.append((Path(self.path).name, list(positions)))
         return real(self, positions)
 
-    placed: list[int] = []
-    place = _direct.DirectAppender._place
-
-    def counting(self: _direct.DirectAppender, chunks: tuple[bytes, ...], flush: bool) -> None:
-        placed.append(len(chunks))
-        place(self, chunks, flush)
-
     monkeypatch.setattr(RobomimicSource, "iter_episodes_at", recording)
-    monkeypatch.setattr(_direct.DirectAppender, "_place", counting)
+    placed = _count_placed(monkeypatch)
     _ingest(files, tmp_path / "par.zarr", 2, fpc=1)
     assert read == [(files[0].name, [0])]
     assert len(placed) == 2 * 7  # the 7 episodes after the first, two cameras each

@@ -204,9 +204,10 @@ def _context(factories: Sequence[Callable[[], EpisodeSource]]) -> Any:
     A spawned worker imports what it needs afresh (~0.33 s of CPU each; ~0.75 s while that
     included zarr and the store), the same import on both cores at once while the writer checks
     the files. The fork server is one process that imports it (and the caller's main module)
-    once; each worker is then forked from it, a few milliseconds. Like spawn, it never forks the writer itself, whose threads
-    (zarr's I/O loop, the decode pool) a fork would copy mid-step. Its preload takes effect when
-    the server starts, on the first ingest of this process; later ones reuse that server."""
+    once; each worker is then forked from it, a few milliseconds. Like spawn, it never forks the
+    writer itself, whose threads (zarr's I/O loop, the decode pool) a fork would copy mid-step.
+    Its preload takes effect when the server starts, on the first ingest of this process; later
+    ones reuse that server."""
     if "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
@@ -288,9 +289,6 @@ def _start(procs: Sequence[Any]) -> Callable[..., None]:
         except BaseException as exc:  # noqa: BLE001 - raised by the writer, when it waits for them
             errors.append(exc)
 
-    if len(procs) == 1 and isinstance(procs[0], threading.Thread):
-        procs[0].start()  # a reader thread starts at once
-        return lambda raise_error=True: None
     thread = threading.Thread(target=run, name="ldp-ingest-start", daemon=True)
     thread.start()
 

@@ -338,10 +338,10 @@ def _read_first(store: Store, sources: Sequence[Callable[[], EpisodeSource]], gu
 
 
 def _first_word(store: Store, feed: Generator[Any, None, None], guessed: dict[str, Any]) -> tuple[list[Any], BaseException | None]:
-    """On a store without image streams, before the files are checked: take the workers' items up
-    to the first episode, work out from it the encodings its streams will have
-    (:meth:`Store.planned_frame_encodings`, nothing written), and take one item more, which sends
-    the workers that word (the feed tells them before it waits). The workers then compress while
+    """On a store without image streams, before the files are checked, where :func:`_read_first`
+    did not read the first episode: take the workers' items up to it, work out from it the
+    encodings its streams will have (:meth:`Store.planned_frame_encodings`, nothing written),
+    and take one item more, which sends the workers that word (the feed tells them before it waits). The workers then compress while
     this thread checks the files, instead of waiting for the first append after it (measured:
     a core idle for 1.4 s of a 7.4 s ingest of 20k real steps). Returns the items taken and the
     error the feed raised, if any: it is raised only if the check finds nothing, whose own error

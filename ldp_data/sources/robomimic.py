@@ -520,8 +520,6 @@ def _read_gzip_rows(ds: h5py.Dataset, tail: h5py.Dataset | None) -> np.ndarray |
         return None
     n, rows = int(ds.shape[0]), int(chunks[0])
     count = -(-n // rows)
-    if ds.id.get_num_chunks() != count:
-        return None  # chunks never written (they read as the fill value)
     raw = _raw_chunks(ds, count, rows)
     if raw is None:
         return None
@@ -557,48 +555,72 @@ def _read_gzip_rows(ds: h5py.Dataset, tail: h5py.Dataset | None) -> np.ndarray |
 
 
 def _raw_chunks(ds: h5py.Dataset, count: int, rows: int) -> list[Any] | None:
-    """The stored (still compressed) bytes of ``ds``'s ``count`` chunks, in order, or None if
-    one was stored with its filter skipped or cannot be read so. From a plain (``sec2``) file:
-    their places from one ``chunk_iter`` walk, then one ``pread`` of each run of chunks stored
-    back to back (frames written in order are: the whole dataset in one read), sliced without
-    copying; about half what a ``read_direct_chunk`` per chunk costs (~3.4 against ~7 µs)."""
+    """The stored (still compressed) bytes of ``ds``'s ``count`` chunks, in order, or None if one
+    was never written (it reads as the fill value) or was stored with its filter skipped. From a
+    plain (``sec2``) file: their places from one ``chunk_iter`` walk, then one ``pread`` of each
+    run of chunks stored back to back (frames written in order are: the whole dataset in one
+    read), sliced without copying; about half what a ``read_direct_chunk`` per chunk costs (~3.4
+    against ~7 µs). Elsewhere, or if a read comes back short, ``read_direct_chunk``."""
+    fd = _descriptor(ds)
+    places = _chunk_places(ds) if fd is not None else None
+    if fd is not None and places is not None:
+        if len(places) != count or any(p[0] != k * rows or p[3] for k, p in enumerate(places)):
+            return None
+        out = _read_runs(fd, places)
+        if out is not None:
+            return out
+    if ds.id.get_num_chunks() != count:
+        return None
     zeros = (0,) * (ds.ndim - 1)
-    try:
-        fd = ds.file.id.get_vfd_handle() if ds.file.driver == "sec2" and hasattr(ds.id, "chunk_iter") else None
-    except (OSError, RuntimeError, ValueError):
-        fd = None
-    if isinstance(fd, int):
-        places: list[tuple[int, int, int, int]] = []
-        try:
-            ds.id.chunk_iter(lambda c: places.append((int(c.chunk_offset[0]), int(c.byte_offset), int(c.size),
-                                                      int(c.filter_mask))))
-        except (OSError, RuntimeError, ValueError):
-            places = []
-        places.sort()
-        if len(places) == count and all(p[0] == k * rows and p[3] == 0 for k, p in enumerate(places)):
-            out: list[Any] = []
-            k = 0
-            while k < count:  # a run of chunks stored back to back: one read
-                j, end = k + 1, places[k][1] + places[k][2]
-                while j < count and places[j][1] == end:
-                    end += places[j][2]
-                    j += 1
-                start = places[k][1]
-                try:
-                    blob = os.pread(fd, end - start, start)
-                except OSError:
-                    break
-                if len(blob) != end - start:
-                    break
-                whole = memoryview(blob)
-                out += [whole[p[1] - start : p[1] - start + p[2]] for p in places[k:j]]
-                k = j
-            else:
-                return out
     try:
         raw = [ds.id.read_direct_chunk((i, *zeros)) for i in range(0, count * rows, rows)]
     except (KeyError, OSError, RuntimeError, ValueError):
         return None
     if any(mask for mask, _ in raw):
-        return None  # a chunk stored with its filter skipped
+        return None
     return [data for _, data in raw]
+
+
+def _descriptor(ds: h5py.Dataset) -> int | None:
+    """The OS file descriptor under ``ds``'s file where HDF5 keeps a plain one (``sec2``)."""
+    if ds.file.driver != "sec2" or not hasattr(ds.id, "chunk_iter"):
+        return None
+    try:
+        fd = ds.file.id.get_vfd_handle()
+    except (OSError, RuntimeError, ValueError):
+        return None
+    return fd if isinstance(fd, int) else None
+
+
+def _chunk_places(ds: h5py.Dataset) -> list[tuple[int, int, int, int]] | None:
+    """Every stored chunk's (first row, file offset, size, filter mask), by first row."""
+    places: list[tuple[int, int, int, int]] = []
+    try:
+        ds.id.chunk_iter(lambda c: places.append((int(c.chunk_offset[0]), int(c.byte_offset), int(c.size),
+                                                  int(c.filter_mask))))
+    except (OSError, RuntimeError, ValueError):
+        return None
+    return sorted(places)
+
+
+def _read_runs(fd: int, places: list[tuple[int, int, int, int]]) -> list[memoryview] | None:
+    """The chunks at ``places``, one ``pread`` per run of them stored back to back; None if a
+    read fails or comes back short."""
+    out: list[memoryview] = []
+    k = 0
+    while k < len(places):
+        start = places[k][1]
+        j, end = k + 1, start + places[k][2]
+        while j < len(places) and places[j][1] == end:
+            end += places[j][2]
+            j += 1
+        try:
+            blob = os.pread(fd, end - start, start)
+        except OSError:
+            return None
+        if len(blob) != end - start:
+            return None
+        whole = memoryview(blob)
+        out += [whole[p[1] - start : p[1] - start + p[2]] for p in places[k:j]]
+        k = j
+    return out

@@ -27,7 +27,7 @@ import zarr
 import zstandard
 from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
 
-from ldp_data.store._frames import EncodedRows, FrameEncoding
+from ldp_data.store._frames import EncodedRows, FrameEncoding, frame_encoding_for
 
 EMPTY = np.uint64(2**64 - 1)
 ENCODE_THREADS = max(1, min(os.cpu_count() or 1, 8))  # chunks of one append compressed at once
@@ -97,10 +97,7 @@ class _Layout:
             self._cctx, self._dctx = self._dict_codec.compressor(), self._dict_codec.decompressor()
         self.frame_encoding: FrameEncoding | None = None  # set where a chunk holds one row
         if self.rows_per_chunk == 1:
-            dc = self._dict_codec
-            self.frame_encoding = FrameEncoding(self.dtype.str, self.row_shape, level,
-                                                dc.dictionary if dc is not None else None,
-                                                dc.dict_type if dc is not None else "raw")
+            self.frame_encoding = frame_encoding_for(self.dtype, self.row_shape, chain[1] if len(chain) == 2 else None)
 
     def new_decompressor(self) -> zstandard.ZstdDecompressor | None:
         """A fresh decompressor for this layout's chunks (one per thread: they are not thread-safe)."""

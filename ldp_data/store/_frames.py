@@ -84,6 +84,18 @@ class FrameEncoding:
         return EncodedRows(self, tuple(cctx.compress(r.data) for r in raw))
 
 
+def frame_encoding_for(dtype: Any, row_shape: tuple[int, ...], codec: Any) -> FrameEncoding:
+    """How an array of one-row chunks of ``dtype`` and ``row_shape`` compresses a row with its
+    bytes-to-bytes ``codec``: None (rows stored raw), zarr's zstd, or ``ldp_data.zstd_dict``
+    (one with a ``dictionary``). What an array's appender holds and what a new store plans."""
+    dt, shape = np.dtype(dtype).newbyteorder("<").str, tuple(row_shape)
+    if codec is None:
+        return FrameEncoding(dt, shape, None)
+    if hasattr(codec, "dictionary"):
+        return FrameEncoding(dt, shape, int(codec.level), codec.dictionary, codec.dict_type)
+    return FrameEncoding(dt, shape, int(codec.level))
+
+
 @dataclass(frozen=True)
 class EncodedRows:
     """A stream's rows of one episode, each already compressed as its own chunk."""

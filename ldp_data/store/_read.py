@@ -220,6 +220,14 @@ def _run_all(reads: list[_Read]) -> None:
             t.out[t.out_pos] = rows[t.rows_in_chunk]
 
 
+def _decode_frame(lay: Any, dctx: Any, piece: memoryview, nbytes: int) -> bytes:
+    """One one-row chunk decompressed, checked to be a whole row."""
+    raw: bytes = dctx.decompress(piece, max_output_size=nbytes)
+    if len(raw) != nbytes:
+        raise ValueError(f"{lay.dir}: a chunk decodes to {len(raw)} bytes, not {nbytes}")
+    return raw
+
+
 def _run_frames(rd: _Read, data: memoryview, lay: Any) -> None:
     """:func:`_run_all` for one-row chunks (frames): each decoded straight into its output row
     (as :func:`_run_spans` does), a row asked for twice copied from the first."""
@@ -229,9 +237,7 @@ def _run_frames(rd: _Read, data: memoryview, lay: Any) -> None:
         dst = views.get(id(t.out))
         if dst is None:
             dst = views[id(t.out)] = memoryview(t.out.reshape(-1).view(np.uint8))  # gather's new arrays
-        raw = dctx.decompress(data[t.off - rd.off : t.off - rd.off + t.nbytes], max_output_size=nbytes)
-        if len(raw) != nbytes:
-            raise ValueError(f"{lay.dir}: a chunk decodes to {len(raw)} bytes, not {nbytes}")
+        raw = _decode_frame(lay, dctx, data[t.off - rd.off : t.off - rd.off + t.nbytes], nbytes)
         pos = t.out_pos
         for p in (range(pos.start or 0, pos.stop) if isinstance(pos, slice) else pos.tolist()):
             dst[p * nbytes : (p + 1) * nbytes] = raw
@@ -356,10 +362,7 @@ def _run_spans(parts: list[tuple[_Span, int, int]]) -> None:
         dst = memoryview(sp.out.reshape(-1).view(np.uint8))  # gather's own new, contiguous array
         at = (sp.pos + a) * nbytes
         for o, n in segs:
-            raw = dctx.decompress(data[o - base : o - base + n], max_output_size=nbytes)
-            if len(raw) != nbytes:
-                raise ValueError(f"{lay.dir}: a chunk decodes to {len(raw)} bytes, not {nbytes}")
-            dst[at : at + nbytes] = raw
+            dst[at : at + nbytes] = _decode_frame(lay, dctx, data[o - base : o - base + n], nbytes)
             at += nbytes
 
 

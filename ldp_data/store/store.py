@@ -61,6 +61,7 @@ from ldp_data.models import (
 from ldp_data.store import _read
 from ldp_data.store._direct import DirectAppender, DirectReader, EncodedRows, FrameEncoding, supported
 from ldp_data.store._extra import SCORE_PREFIX, column_attrs, drop_column, is_extra, write_column
+from ldp_data.store._frames import frame_encoding_for
 from ldp_data.store._lock import WriterLock
 from ldp_data.store._nodes import NodeWriter
 from ldp_data.store._prepare import PreparedEpisode, prepare_episode
@@ -397,13 +398,9 @@ class Store:
             if spec.kind != "image" or spec.frames_per_chunk != 1 or dtype.kind not in "biuf" or dtype.byteorder == ">":
                 continue
             codec = make_codec(spec.codec, ep.streams[name])
-            if codec is None:
-                out[name] = FrameEncoding(dtype.newbyteorder("<").str, tuple(spec.shape), None)
-            elif isinstance(codec, ZstdCodec) and not codec.checksum:
-                out[name] = FrameEncoding(dtype.newbyteorder("<").str, tuple(spec.shape), int(codec.level))
-            elif hasattr(codec, "dictionary"):
-                out[name] = FrameEncoding(dtype.newbyteorder("<").str, tuple(spec.shape), int(codec.level),
-                                          codec.dictionary, codec.dict_type)
+            if isinstance(codec, ZstdCodec) and codec.checksum:
+                continue  # not a chain the direct appender takes
+            out[name] = frame_encoding_for(dtype, tuple(spec.shape), codec)
         return out
 
     def read_frame(self, stream: str, step: int) -> np.ndarray:
