@@ -295,3 +295,109 @@ def test_gzip_chunks_read_with_a_tail_row_out_of_order_and_without_a_file_descri
         assert raw is not None and [bytes(c) for c in raw] == [f["x"].id.read_direct_chunk((t, 0, 0, 0))[1]
                                                                for t in range(frames.shape[0])]
     assert len(runs) == 2, runs
+
+
+def test_demo_members_answer_as_h5py_and_open_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``_Opened`` (a demo's members for the check and the read) says what h5py says of every
+    path — nested, missing, below a dataset, a dangling soft link — and the check and the read
+    of a file with nested observations each open a member at most once, with the same episodes
+    as h5py's own reads."""
+    from ldp_data.sources import robomimic
+
+    path = tmp_path / "nested.hdf5"
+    rng = np.random.default_rng(3)
+    with h5py.File(path, "w") as f:
+        for d in ("demo_0", "demo_1"):
+            g = f.create_group(f"data/{d}")
+            g.create_dataset("actions", data=rng.standard_normal((6, 2)))
+            for grp in ("obs", "next_obs"):
+                g.create_dataset(f"{grp}/eef", data=rng.standard_normal((6, 3)).astype(np.float32))
+                g.create_dataset(f"{grp}/arm/joints", data=rng.standard_normal((6, 4)).astype(np.float32))
+            g["obs/gone"] = h5py.SoftLink("/nowhere")
+            g.attrs["num_samples"] = 6
+    with h5py.File(path, "r") as f:
+        g = f["data/demo_0"]
+        o = robomimic._Opened(g)
+        for p in ("actions", "obs", "obs/eef", "obs/arm", "obs/arm/joints", "obs/arm/nope", "obs/nope/x",
+                  "actions/x", "obs/gone", "nope", "next_obs/arm/joints"):
+            assert o.has(p) == (p in g), p
+        assert [k for k, _ in o.flat("obs")] == [k for k, _ in robomimic.flat_datasets(g["obs"])
+                                                 if k != "gone"] == ["arm/joints", "eef"]
+
+    opened: list[tuple[str, str]] = []
+    real = robomimic.child
+    monkeypatch.setattr(robomimic, "child", lambda g, name: (opened.append((g.name, name)), real(g, name))[1])
+    src = RobomimicSource(path, RobomimicOptions(obs_keys=("eef", "arm/joints")))
+    src.validate()
+    assert len(opened) == len(set(opened)) and ("/data/demo_1", "next_obs/arm/joints") in opened
+    opened.clear()
+    episodes = list(src.iter_episodes())
+    assert len(opened) == len(set(opened))
+    with h5py.File(path, "r") as f:
+        for ep, d in zip(episodes, ("demo_0", "demo_1"), strict=True):
+            g = f["data"][d]
+            for key in ("eef", "arm/joints"):
+                want = np.concatenate([g[f"obs/{key}"][()], g[f"next_obs/{key}"][-1:]])
+                np.testing.assert_array_equal(ep.streams[f"obs/{key}"], want)
+            np.testing.assert_array_equal(ep.streams["action"][:-1], g["actions"][()].astype(np.float32))
+    src.close()
+    with RobomimicSource(path) as every:  # the keys found by the walk: the dangling link is left out
+        every.validate()
+        assert {k for k in next(every.iter_episodes()).streams if k.startswith("obs/")} == {"obs/eef", "obs/arm/joints"}
+
+
+def test_small_reads_as_h5py_reads_them(tmp_path: Path) -> None:
+    """``read_whole`` (one low-level read) gives what ``ds[()]`` gives — values, dtype, shape —
+    for floats, ints, bools, big-endian, scalar, empty and string datasets; ``_last_row_into``
+    gives ``ds[-1]`` from the raw last chunk, full or partial, and declines (leaving the row as
+    it was) for other filters, a chunk stored unfiltered, a contiguous dataset or another dtype."""
+    from ldp_data.sources import robomimic
+
+    rng = np.random.default_rng(4)
+    frames = rng.integers(0, 256, (7, 6, 5, 3), dtype=np.uint8)
+    with h5py.File(tmp_path / "f.hdf5", "w") as f:
+        f["f32"] = rng.standard_normal((5, 3)).astype(np.float32)
+        f["i64"] = rng.integers(-9, 9, (4,))
+        f["bool"] = np.array([True, False, True])
+        f["be"] = rng.standard_normal((3, 2)).astype(">f8")
+        f["scalar"] = 2.5
+        f["empty"] = np.zeros((0, 3), np.float32)
+        f["text"] = np.array([b"a", b"bc"])
+        for rows in (1, 4):
+            f.create_dataset(f"gzip{rows}", data=frames, chunks=(rows, 6, 5, 3), compression="gzip")
+        f.create_dataset("lzf", data=frames, chunks=(1, 6, 5, 3), compression="lzf")
+        f.create_dataset("plain", data=frames)
+        raw = f.create_dataset("unfiltered", shape=frames.shape, dtype=np.uint8, chunks=(1, 6, 5, 3), compression="gzip")
+        for t in range(frames.shape[0]):
+            raw.id.write_direct_chunk((t, 0, 0, 0), frames[t].tobytes(), filter_mask=1)
+    with h5py.File(tmp_path / "f.hdf5", "r") as f:
+        for name in ("f32", "i64", "bool", "be", "scalar", "empty", "text"):
+            got, want = robomimic.read_whole(f[name]), f[name][()]
+            np.testing.assert_array_equal(got, want)
+            assert np.asarray(got).dtype == np.asarray(want).dtype and np.shape(got) == np.shape(want), name
+        for name, takes in (("gzip1", True), ("gzip4", True), ("lzf", False), ("plain", False), ("unfiltered", False)):
+            row = np.full((6, 5, 3), 7, np.uint8)
+            assert robomimic._last_row_into(f[name], row) == takes, name
+            np.testing.assert_array_equal(row, frames[-1] if takes else np.full((6, 5, 3), 7, np.uint8))
+            np.testing.assert_array_equal(f["unfiltered"][-1], frames[-1])
+        assert not robomimic._last_row_into(f["gzip1"], np.zeros((6, 5, 3), np.int16))
+
+
+def test_a_short_camera_is_inflated_on_the_raw_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A 40-frame 84x84 camera (847 KB, as a quarter of the demos in real Lift renders are) is
+    read from its raw chunks, not left to h5py (its zlib: ~2.6x slower a frame there); a
+    one-frame dataset is left to h5py."""
+    from ldp_data.sources import robomimic
+
+    rng = np.random.default_rng(5)
+    frames = rng.integers(0, 256, (40, 84, 84, 3), dtype=np.uint8)
+    with h5py.File(tmp_path / "f.hdf5", "w") as f:
+        f.create_dataset("short", data=frames, chunks=(1, 84, 84, 3), compression="gzip")
+        f.create_dataset("one", data=frames[:1], chunks=(1, 84, 84, 3), compression="gzip")
+    calls: list[str] = []
+    real = robomimic._raw_chunks
+    monkeypatch.setattr(robomimic, "_raw_chunks", lambda ds, *a: (calls.append(ds.name), real(ds, *a))[1])
+    with h5py.File(tmp_path / "f.hdf5", "r") as f:
+        np.testing.assert_array_equal(robomimic.read_dataset(f["short"]), frames)
+        np.testing.assert_array_equal(robomimic.read_dataset(f["one"]), frames[:1])
+    assert calls == ["/short"]

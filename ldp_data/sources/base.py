@@ -9,6 +9,7 @@ episode, never by the dataset.
 from __future__ import annotations
 
 import contextlib
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -94,16 +95,18 @@ def open_hdf5(path: str, what: str) -> h5py.File:
         raise SourceError(path, f"HDF5 file cannot be opened (truncated or corrupt?): {exc}") from None
 
 
-def stored_fraction_problem(ds: h5py.Dataset) -> str | None:
+def stored_fraction_problem(ds: h5py.Dataset, shape: tuple[int, ...] | None = None) -> str | None:
     """Why a dataset's declared shape is not backed by data in the file, or None.
 
     A header can declare any length (say 10^12 rows) without the file holding it; reading it
     would allocate the declared size. HDF5 allocates storage only when data is written, so a
     dataset with fewer stored chunks (or bytes) than its shape needs was never written whole.
+    ``shape``: ``ds.shape`` where the caller has it (each ask is an HDF5 call, ~9 us).
     """
     try:
         dsid = ds.id
-        shape = dsid.shape  # the low-level calls: each high-level property re-asks HDF5 for a plist
+        if shape is None:
+            shape = dsid.shape  # the low-level calls: each high-level property re-asks HDF5 for a plist
         if 0 in shape:
             return None
         plist = dsid.get_create_plist()
@@ -114,7 +117,7 @@ def stored_fraction_problem(ds: h5py.Dataset) -> str | None:
             if layout == h5py.h5d.COMPACT:
                 return None
             stored = dsid.get_storage_size()
-            nbytes = int(np.prod(shape, dtype=np.int64)) * dsid.dtype.itemsize
+            nbytes = math.prod(shape) * ds.dtype.itemsize  # Python ints: no overflow, no numpy call
             if stored < nbytes:
                 return f"declares shape {shape} ({nbytes:,} bytes) but the file stores {stored:,} bytes of it"
             return None

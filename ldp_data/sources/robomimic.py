@@ -71,6 +71,77 @@ def has(g: h5py.Group, name: str) -> bool:
     return name.encode("utf-8") in g.id
 
 
+def read_whole(ds: h5py.Dataset, shape: tuple[int, ...] | None = None) -> Any:
+    """``ds[()]``; a numeric array as one low-level read into a new array of the file's dtype,
+    without h5py's selection machinery (~50 of the ~110 us a small dataset's ``ds[()]`` takes;
+    a demo has ~9 of them). ``shape``: ``ds.shape`` where the caller has it."""
+    dtype = ds.dtype
+    shape = ds.id.shape if shape is None else shape
+    if dtype.kind not in "biuf" or not shape or 0 in shape:
+        return ds[()]
+    out = np.empty(shape, dtype)
+    ds.id.read(h5py.h5s.ALL, h5py.h5s.ALL, out)
+    return out
+
+
+class _Opened:
+    """One demo's group and the members the check and the read ask for, each opened once
+    (:func:`child`) by its path below the demo, however often they are asked for: opening is
+    most of what the check costs (a demo's ~18 datasets, ~50 us each) and the read asked for
+    several twice (the observation keys' walk, then each key)."""
+
+    __slots__ = ("group", "_items", "_shapes", "_names")
+
+    def __init__(self, group: Any) -> None:
+        self.group = group
+        self._items: dict[str, Any] = {}
+        self._shapes: dict[str, tuple[int, ...]] = {}
+        self._names: dict[str, frozenset[str] | None] = {}
+
+    def get(self, path: str) -> Any:
+        """``group[path]``."""
+        item = self._items.get(path)
+        if item is None:
+            item = self._items[path] = child(self.group, path)
+        return item
+
+    def has(self, path: str) -> bool:
+        """``path in group``: from each parent group's names, listed once (asking HDF5 whether a
+        path exists looks up every object on it, ~35 us a member)."""
+        if path in self._items:
+            return True
+        parent, _, name = path.rpartition("/")
+        if parent not in self._names:
+            if parent and not self.has(parent):
+                self._names[parent] = None
+            else:
+                item = self.get(parent) if parent else self.group
+                self._names[parent] = frozenset(item) if isinstance(item, h5py.Group) else None
+        names = self._names[parent]
+        return names is not None and name in names
+
+    def shape(self, path: str) -> tuple[int, ...]:
+        """``group[path].shape`` (a dataset's), asked of HDF5 once."""
+        shape = self._shapes.get(path)
+        if shape is None:
+            shape = self._shapes[path] = self.get(path).id.shape
+        return shape
+
+    def flat(self, path: str) -> list[tuple[str, h5py.Dataset]]:
+        """:func:`flat_datasets` of the group at ``path``, its members opened here (and kept)."""
+        out: list[tuple[str, h5py.Dataset]] = []
+        for name in self.get(path):  # names only: iterating a group opens nothing
+            try:
+                item = self.get(f"{path}/{name}")
+            except KeyError:  # a dangling link: skipped, as h5py's items() gives it as None
+                continue
+            if isinstance(item, h5py.Group):
+                out.extend((f"{name}/{rel}", ds) for rel, ds in self.flat(f"{path}/{name}"))
+            elif isinstance(item, h5py.Dataset):
+                out.append((name, item))
+        return out
+
+
 @dataclass
 class RobomimicOptions:
     obs_keys: Sequence[str] | None = None  # None: every key under obs/
@@ -182,22 +253,26 @@ class RobomimicSource(EpisodeSource):
     def env_args(self) -> Any:
         return self._env_args
 
-    def _obs_keys_for(self, demo: str, g: h5py.Group) -> list[str]:
+    def _open(self, demo: str) -> _Opened:
+        return _Opened(child(self._data, demo))
+
+    def _obs_keys_for(self, demo: str, o: _Opened) -> list[str]:
         keys = self._keys.get(demo)
         if keys is None:
-            keys = self._keys[demo] = self._find_obs_keys(demo, g)
+            keys = self._keys[demo] = self._find_obs_keys(demo, o)
         return list(keys)
 
-    def _find_obs_keys(self, demo: str, g: h5py.Group) -> list[str]:
-        if "obs" not in g:
+    def _find_obs_keys(self, demo: str, o: _Opened) -> list[str]:
+        if not o.has("obs"):
             if self.opts.obs_keys:
                 raise SourceFieldError(self.path, demo, "obs", "missing (this file has no observations; "
                                        "render them from states with 'ldp-data ingest render')")
             return []
-        if not isinstance(g["obs"], h5py.Group):
+        if not isinstance(o.get("obs"), h5py.Group):
             raise SourceFieldError(self.path, demo, "obs", "is not a group")
-        present = [k for k, _ in flat_datasets(g["obs"])]
-        return list(self.opts.obs_keys) if self.opts.obs_keys else present
+        if self.opts.obs_keys:
+            return list(self.opts.obs_keys)
+        return [k for k, _ in o.flat("obs")]
 
     def validate(self) -> None:
         if not self._demos:
@@ -206,8 +281,9 @@ class RobomimicSource(EpisodeSource):
         first_demo = ""
         for demo in self._demos:
             try:
-                self._validate_demo(demo)
-                keys = self._obs_keys_for(demo, self._data[demo])
+                o = self._open(demo)
+                self._validate_demo(demo, o)
+                keys = self._obs_keys_for(demo, o)
             except SourceError:
                 raise
             except (OSError, KeyError, RuntimeError) as exc:
@@ -227,38 +303,39 @@ class RobomimicSource(EpisodeSource):
                 "missing: a state-only file (states and actions, no observations, like a raw robosuite demo); "
                 "render observations with 'ldp-data ingest render', or pass --state-only to store it without them")
 
-    def _dataset(self, demo: str, g: h5py.Group, name: str, label: str | None = None) -> h5py.Dataset:
-        """``g[name]`` checked to be a dataset whose shape the file backs; errors name ``label``
-        (default ``name``)."""
-        ds = child(g, name)
-        name = label or name
+    def _dataset(self, demo: str, o: _Opened, name: str, label: str | None = None) -> h5py.Dataset:
+        """The demo's member ``name`` checked to be a dataset whose shape the file backs; errors
+        name ``label`` (default ``name``)."""
+        ds = o.get(name)
+        label = label or name
         if not isinstance(ds, h5py.Dataset):
-            raise SourceFieldError(self.path, demo, name, "is a group, expected a dataset")
-        problem = stored_fraction_problem(ds)
+            raise SourceFieldError(self.path, demo, label, "is a group, expected a dataset")
+        problem = stored_fraction_problem(ds, o.shape(name))
         if problem:
-            raise SourceFieldError(self.path, demo, name, problem)
+            raise SourceFieldError(self.path, demo, label, problem)
         return ds
 
-    def _check_finite(self, demo: str, name: str, ds: h5py.Dataset) -> None:
+    def _check_finite(self, demo: str, name: str, ds: h5py.Dataset, shape: tuple[int, ...] | None = None) -> None:
         if not np.issubdtype(ds.dtype, np.floating):
             return
-        vals = ds[()]
+        vals = read_whole(ds, shape)
         bad = ~np.isfinite(vals.reshape(vals.shape[0], -1)).all(axis=1) if vals.ndim else ~np.isfinite(vals)
         if np.any(bad):
             t = int(np.flatnonzero(bad)[0])
             raise SourceFieldError(self.path, demo, name, f"NaN/inf at step {t} ({int(bad.sum())} steps)")
 
-    def _validate_demo(self, demo: str) -> None:
-        g = self._data[demo]
+    def _validate_demo(self, demo: str, o: _Opened) -> None:
+        g = o.group
         if not isinstance(g, h5py.Group):
             raise SourceFieldError(self.path, demo, demo, "is not a group")
         # shapes first, from metadata only: nothing is read before every length is known to fit
-        if "actions" not in g:
+        if not o.has("actions"):
             raise SourceFieldError(self.path, demo, "actions", "missing (a robomimic demo has one action per step)")
-        a = self._dataset(demo, g, "actions")
-        if a.ndim != 2:
-            raise SourceFieldError(self.path, demo, "actions", f"expected (N, A), got shape {a.shape}")
-        n = a.shape[0]
+        a = self._dataset(demo, o, "actions")
+        a_shape = o.shape("actions")
+        if len(a_shape) != 2:
+            raise SourceFieldError(self.path, demo, "actions", f"expected (N, A), got shape {a_shape}")
+        n = a_shape[0]
         if n == 0:
             raise SourceFieldError(self.path, demo, "actions", "zero steps")
         if n > MAX_STEPS:
@@ -273,16 +350,14 @@ class RobomimicSource(EpisodeSource):
             if declared != n:
                 raise SourceFieldError(self.path, demo, "num_samples",
                                        f"attribute says {declared} steps but actions has {n}")
-        keys = self._obs_keys_for(demo, g)
+        keys = self._obs_keys_for(demo, o)
         obs: list[tuple[str, h5py.Dataset]] = []
-        obs_g = child(g, "obs") if keys else None  # each group opened once
-        next_g = child(g, "next_obs") if keys and self.opts.final_obs and has(g, "next_obs") else None
+        nexts = bool(keys) and self.opts.final_obs and o.has("next_obs")
         for key in keys:
-            assert obs_g is not None
-            if not has(obs_g, key):
+            if not o.has(f"obs/{key}"):
                 raise SourceFieldError(self.path, demo, f"obs/{key}", "missing")
-            ds = self._dataset(demo, obs_g, key, f"obs/{key}")
-            shape, dtype = ds.shape, ds.dtype
+            ds = self._dataset(demo, o, f"obs/{key}")
+            shape, dtype = o.shape(f"obs/{key}"), ds.dtype
             if len(shape) == 0 or shape[0] != n:
                 raise SourceFieldError(self.path, demo, f"obs/{key}",
                                        f"has {shape[0] if shape else 0} steps but actions has {n}")
@@ -295,39 +370,39 @@ class RobomimicSource(EpisodeSource):
                 pass
             elif not np.issubdtype(dtype, np.number):
                 raise SourceFieldError(self.path, demo, f"obs/{key}", f"expected numbers, got {dtype}")
-            if next_g is not None and has(next_g, key):
-                nxt = self._dataset(demo, next_g, key, f"next_obs/{key}")
-                if nxt.shape != shape:
+            if nexts and o.has(f"next_obs/{key}"):
+                self._dataset(demo, o, f"next_obs/{key}")
+                if o.shape(f"next_obs/{key}") != shape:
                     raise SourceFieldError(self.path, demo, f"next_obs/{key}",
-                                           f"shape {nxt.shape} differs from obs/{key} {ds.shape}")
+                                           f"shape {o.shape(f'next_obs/{key}')} differs from obs/{key} {shape}")
             obs.append((f"obs/{key}", ds))
         for name in ("rewards", "dones"):
-            if name in g:
-                ds = self._dataset(demo, g, name)
+            if o.has(name):
+                ds = self._dataset(demo, o, name)
                 if ds.size != n:
                     raise SourceFieldError(self.path, demo, name, f"has {ds.size} values but actions has {n} steps")
                 if not (np.issubdtype(ds.dtype, np.number) or ds.dtype == np.bool_):
                     raise SourceFieldError(self.path, demo, name, f"expected numbers, got {ds.dtype}")
-        for name, ds in self._state_datasets(demo, g):
+        for name, ds in self._state_datasets(demo, o):
             if ds.ndim == 0 or ds.shape[0] != n:
                 raise SourceFieldError(self.path, demo, name,
                                        f"has {ds.shape[0] if ds.ndim else 0} steps but actions has {n}")
         # then values
-        self._check_finite(demo, "actions", a)
+        self._check_finite(demo, "actions", a, a_shape)
         for name, ds in obs:
             if not name.endswith("_image"):
-                self._check_finite(demo, name, ds)
-        if self.opts.optimality == "from-success" and self._success(demo, g) is None:
+                self._check_finite(demo, name, ds, o.shape(name))
+        if self.opts.optimality == "from-success" and self._success(o, g.attrs) is None:
             raise SourceFieldError(self.path, demo, "success",
                                    "--optimality from-success, but the file records no success for this demo "
                                    "(no 'success' attribute; try --success-from rewards)")
 
-    def _state_datasets(self, demo: str, g: h5py.Group) -> list[tuple[str, h5py.Dataset]]:
+    def _state_datasets(self, demo: str, o: _Opened) -> list[tuple[str, h5py.Dataset]]:
         """``states`` as one dataset, or a nested group flattened (other simulators' recorders);
         nested members that are not per-step numbers are skipped with a warning."""
-        if "states" not in g:
+        if not o.has("states"):
             return []
-        item = g["states"]
+        item = o.get("states")
         if isinstance(item, h5py.Dataset):
             problem = stored_fraction_problem(item)
             if problem:
@@ -336,7 +411,7 @@ class RobomimicSource(EpisodeSource):
                 raise SourceFieldError(self.path, demo, "states", f"expected numbers, got {item.dtype}")
             return [("states", item)]
         out = []
-        for rel, ds in flat_datasets(item):
+        for rel, ds in o.flat("states"):
             name = f"states/{rel}"
             if not np.issubdtype(ds.dtype, np.number) or ds.ndim == 0:
                 self.warn(f"{self.path}: {demo}: {name}: not a per-step numeric array ({ds.dtype} {ds.shape}); skipped")
@@ -348,14 +423,15 @@ class RobomimicSource(EpisodeSource):
         return out
 
     # -- reading -----------------------------------------------------------------------
-    def _success(self, demo: str, g: h5py.Group) -> bool | None:
+    def _success(self, o: _Opened, attrs: Any) -> bool | None:
+        """What the demo records of its success; ``attrs``: its attributes (a mapping)."""
         how = self.opts.success_from
-        if how in ("auto", "attr") and "success" in g.attrs:
-            return bool(np.asarray(g.attrs["success"]).item())
-        if how == "rewards" and "rewards" in g:
-            return bool(np.asarray(g["rewards"][()]).max() >= 1.0)
-        if how == "dones" and "dones" in g:
-            return bool(np.asarray(g["dones"][()])[-1])
+        if how in ("auto", "attr") and "success" in attrs:
+            return bool(np.asarray(attrs["success"]).item())
+        if how == "rewards" and o.has("rewards"):
+            return bool(np.asarray(o.get("rewards")[()]).max() >= 1.0)
+        if how == "dones" and o.has("dones"):
+            return bool(np.asarray(o.get("dones")[()])[-1])
         return None
 
     def _tags_for(self, demo: str) -> tuple[list[str], str | None, str | None]:
@@ -382,19 +458,18 @@ class RobomimicSource(EpisodeSource):
                 raise SourceFieldError(self.path, demo, "data", f"cannot be read (truncated or corrupt?): {exc}") from None
 
     def _read_demo(self, demo: str) -> Episode:
-        g = self._data[demo]
+        o = self._open(demo)
+        g = o.group
+        raw_attrs = dict(g.attrs.items())  # once: the flags below and the episode's attrs
         opts = self.opts
-        keys = self._obs_keys_for(demo, g)
-        obs_g = g["obs"] if keys else None  # each group opened once
-        next_g = g["next_obs"] if keys and opts.final_obs and "next_obs" in g else None
-        final = next_g is not None and all(k in next_g for k in keys)
-        if "ldp_terminal_obs" in g.attrs and not bool(np.asarray(g.attrs["ldp_terminal_obs"]).item()):
+        keys = self._obs_keys_for(demo, o)
+        final = bool(keys) and opts.final_obs and o.has("next_obs") and all(o.has(f"next_obs/{k}") for k in keys)
+        if "ldp_terminal_obs" in raw_attrs and not bool(np.asarray(raw_attrs["ldp_terminal_obs"]).item()):
             final = False  # an ldp-data export of an episode without a final observation
         streams: dict[str, np.ndarray] = {}
         info: dict[str, StreamInfo] = {}
         for key in keys:
-            assert obs_g is not None
-            arr = read_dataset(obs_g[key], next_g[key] if final and next_g is not None else None)
+            arr = read_dataset(o.get(f"obs/{key}"), o.get(f"next_obs/{key}") if final else None)
             if key.endswith("_image"):
                 if opts.flip_images:
                     arr = arr[:, ::-1]
@@ -411,11 +486,12 @@ class RobomimicSource(EpisodeSource):
                 arr = arr.astype(np.float32) if arr.dtype == np.float64 and not key.endswith("state") else arr
                 info[f"obs/{key}"] = StreamInfo(source=f"obs/{key}")
             streams[f"obs/{key}"] = arr
-        n = int(g["actions"].shape[0])
+        actions = o.get("actions")
+        n = int(o.shape("actions")[0])
         pad = 1 if final else 0
-        a = g["actions"][()].astype(np.float32)
-        if "action_valid" in g:  # an ldp-data export: rows that held a neighbour's action
-            ok = np.asarray(g["action_valid"][()], dtype=bool).reshape(-1)
+        a = read_whole(actions, o.shape("actions")).astype(np.float32)
+        if o.has("action_valid"):  # an ldp-data export: rows that held a neighbour's action
+            ok = np.asarray(read_whole(o.get("action_valid")), dtype=bool).reshape(-1)
             if ok.shape[0] != a.shape[0]:
                 raise SourceFieldError(self.path, demo, "action_valid", f"has {ok.shape[0]} steps but actions has {a.shape[0]}")
             a[~ok] = np.nan
@@ -424,13 +500,13 @@ class RobomimicSource(EpisodeSource):
         streams["action"] = a
         info["action"] = StreamInfo(source="actions")
         for src, dst, dtype, fill in (("rewards", "reward", np.float32, np.nan), ("dones", "done", np.bool_, True)):
-            if src in g and "ldp_filled" not in g[src].attrs:  # ldp_filled: not data, written for robomimic's loader
-                v = g[src][()].astype(dtype).reshape(n)
+            if o.has(src) and "ldp_filled" not in o.get(src).attrs:  # ldp_filled: not data, written for robomimic's loader
+                v = read_whole(o.get(src)).astype(dtype).reshape(n)
                 if pad:
                     v = np.concatenate([v, np.array([fill], dtype=dtype)])
                 streams[dst] = v
-        for name, ds in self._state_datasets(demo, g):
-            s = ds[()].astype(np.float64).reshape(n, -1)
+        for name, ds in self._state_datasets(demo, o):
+            s = read_whole(ds).astype(np.float64).reshape(n, -1)
             if s.shape[1] == 0:
                 continue  # a zero-width member holds nothing
             if pad:
@@ -439,7 +515,7 @@ class RobomimicSource(EpisodeSource):
             streams[dst] = s
             info[dst] = StreamInfo(source=name, units="mujoco flattened state" if name == "states" else None)
 
-        success = self._success(demo, g)
+        success = self._success(o, raw_attrs)
         if opts.optimality == "optimal":
             optimal: bool | None = True
         elif opts.optimality == "suboptimal":
@@ -449,7 +525,7 @@ class RobomimicSource(EpisodeSource):
         else:
             optimal = success
         tags, quality, operator = self._tags_for(demo)
-        attrs: dict[str, Any] = {k: _attr_json(v) for k, v in g.attrs.items()}
+        attrs: dict[str, Any] = {k: _attr_json(v) for k, v in raw_attrs.items()}
         attrs["file"] = self._file_attrs
         if operator:
             attrs["operator"] = operator
@@ -491,7 +567,12 @@ try:  # a dependency; plain zlib (slower, same bytes) where its wheel is missing
 except ImportError:  # pragma: no cover - zlib-ng is installed with the package
     _inflate = zlib.decompress
     _InflateError = zlib.error
-_INFLATE_MIN_BYTES = 1 << 20  # smaller datasets: h5py's own read is as fast
+_INFLATE_MIN_BYTES = 1 << 16
+"""Smaller datasets (a frame or two) are left to h5py. Above it the raw path wins whatever the
+length: a demo's first read of its 34-49-frame 84x84 cameras (0.7-1 MB, a quarter of the demos
+in the real Lift renders), alternating fresh processes, 50-61 against 132-149 us a frame with
+h5py, which inflates with zlib into its chunk cache first (a dataset read twice comes from that
+cache: ~9 us a frame, which is what made the 1 MiB this was once look right)."""
 def read_dataset(ds: h5py.Dataset, tail: h5py.Dataset | None = None) -> np.ndarray:
     """``ds[()]`` — with ``tail``, ``ds[()]`` and then ``tail``'s last row (an episode's final
     observation, from ``next_obs``). A large gzip-only dataset chunked along its first axis is
@@ -506,7 +587,7 @@ def read_dataset(ds: h5py.Dataset, tail: h5py.Dataset | None = None) -> np.ndarr
     out = _read_gzip_rows(ds, tail)
     if out is not None:
         return out
-    arr = ds[()]
+    arr = read_whole(ds)
     return arr if tail is None else np.concatenate([arr, tail[-1:]], axis=0)  # type: ignore[no-any-return]
 
 
@@ -549,9 +630,34 @@ def _read_gzip_rows(ds: h5py.Dataset, tail: h5py.Dataset | None) -> np.ndarray |
             raise errors[0]
     except (zlib.error, _InflateError, ValueError):
         return None  # not what the filter pipeline says: let h5py read (and report) it
-    if tail is not None:
-        buf[n] = tail[-1]  # after the chunks: the last one may inflate past row n (its padding)
+    if tail is not None:  # after the chunks: the last one may inflate past row n (its padding)
+        if not _last_row_into(tail, buf[n]):
+            buf[n] = tail[-1]
     return buf[: n + extra]
+
+
+def _last_row_into(ds: h5py.Dataset, out: np.ndarray) -> bool:
+    """Inflate ``ds``'s last row into ``out`` from its raw chunk (zlib-ng: ~130 against ~245 us
+    for h5py's ``ds[-1]`` of an 84x84 frame); False, with ``out`` untouched, where ``ds`` is not
+    gzip-only, chunked along its first axis with ``out``'s row shape and dtype, or its last
+    chunk is missing or was stored unfiltered."""
+    chunks = ds.chunks
+    if (chunks is None or set(ds._filters) != {"gzip"} or ds.dtype != out.dtype
+            or tuple(chunks[1:]) != out.shape or tuple(ds.shape[1:]) != out.shape):
+        return False
+    n, rows = int(ds.shape[0]), int(chunks[0])
+    start = (n - 1) // rows * rows
+    try:
+        mask, raw = ds.id.read_direct_chunk((start, *(0,) * out.ndim))
+        if mask:
+            return False
+        got = np.frombuffer(_inflate(raw), dtype=out.dtype)
+    except (KeyError, OSError, RuntimeError, ValueError, zlib.error, _InflateError):
+        return False
+    if got.size != rows * out.size:
+        return False
+    out[...] = got.reshape(rows, *out.shape)[n - 1 - start]
+    return True
 
 
 def _raw_chunks(ds: h5py.Dataset, count: int, rows: int) -> list[Any] | None:
