@@ -368,3 +368,33 @@ def test_grouped_commits_write_the_same_files(tmp_path: Path) -> None:
     one, grouped = files(tmp_path / "one.zarr"), files(tmp_path / "grouped.zarr")
     assert len(one) > 10 and grouped == one
     assert store_fingerprint(tmp_path / "grouped.zarr") == store_fingerprint(tmp_path / "one.zarr")
+
+
+def test_arrays_grow_by_doubling_and_end_as_long_as_their_data(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Appends outrunning an array double it (at least ``GROW_MIN_ROWS``, whole chunks or
+    shards), so 60 episodes of 100 steps resize each stream a few times, not once per shard; the
+    closed store's arrays are exactly as long as the data, every row read back."""
+    import zarr
+
+    from ldp_data.store._nodes import GROW_MIN_ROWS, grow_capacity
+
+    assert grow_capacity(0, 10, 256) == GROW_MIN_ROWS
+    assert grow_capacity(2048, 2049, 256) == 4096 and grow_capacity(4096, 9000, 256) == 9216
+    assert grow_capacity(0, 5, 3000) == 3000 and grow_capacity(3000, 3001, 3000) == 6000
+    resized: dict[str, int] = {}
+    real = zarr.Array.resize
+    monkeypatch.setattr(zarr.Array, "resize",
+                        lambda self, shape: (resized.__setitem__(self.path, resized.get(self.path, 0) + 1), real(self, shape))[1])
+    eps = [make_episode(100, seed, key=f"ep{seed}") for seed in range(60)]
+    with Store.create(tmp_path / "s.zarr") as st, st.grouped_commits():
+        for ep in eps:
+            st.append_episode(ep)
+    image = [p for p in resized if p.startswith("data/") and "image" in p]
+    assert image and all(resized[p] == 4 for p in image), resized  # 0 -> 2048 -> 4096 -> 8192, trimmed to 6000
+    st = Store.open(tmp_path / "s.zarr")
+    root = zarr.open_group(tmp_path / "s.zarr", mode="r")
+    for name in st.stream_names:
+        assert root[f"data/{name}"].shape[0] == st.n_steps == 60 * 100
+    for i in (0, 31, 59):
+        for name, want in eps[i].streams.items():
+            np.testing.assert_array_equal(st.read_episode(i)[name], want)

@@ -27,7 +27,7 @@ from zarr.core.sync import sync
 from ldp_data.errors import StoreError
 from ldp_data.models import TextColumnAttrs
 from ldp_data.store._direct import DirectAppender, supported
-from ldp_data.store._nodes import NodeWriter
+from ldp_data.store._nodes import NodeWriter, grow_capacity
 
 TEXT_ATTR = "ldp_data_text"
 BYTES_CHUNK = 65536  # bytes per chunk: an append rewrites (at most) one such chunk
@@ -99,11 +99,6 @@ def read_concurrently(reads: list[tuple[zarr.Array, Any]]) -> list[np.ndarray]:
     return [np.asarray(x) for x in sync(run())] if reads else []
 
 
-def _grow(capacity: int, needed: int, chunk: int) -> int:
-    target = max(needed, int(capacity * 1.5))
-    return -(-target // chunk) * chunk
-
-
 class TextColumn:
     """One text column: its arrays, and in memory its rows' offsets and the live end of ``bytes``.
 
@@ -157,7 +152,7 @@ class TextColumn:
         blob, ranges = encode(values, start)
         new_end = start + len(blob)
         if self.data.shape[0] < new_end:
-            self.data.resize((_grow(self.data.shape[0], new_end, BYTES_CHUNK),))
+            self.data.resize((grow_capacity(self.data.shape[0], new_end, BYTES_CHUNK),))
         need = int(ids.max()) + 1 if ids.size else 0
         if need > self.ranges.shape[0]:
             grown = np.zeros((max(need, self.ranges.shape[0] * 3 // 2 + 16), 2), dtype=np.int64)
@@ -169,7 +164,7 @@ class TextColumn:
         self.rows = max(self.rows, need)
         self.end = new_end
         if self.offsets.shape[0] < need:
-            self.offsets.resize((_grow(self.offsets.shape[0], need, OFFSETS_CHUNK), 2))
+            self.offsets.resize((grow_capacity(self.offsets.shape[0], need, OFFSETS_CHUNK), 2))
         return blob, ranges, start
 
     def append(self, values: list[str], *, flush: bool = True) -> list[Any]:

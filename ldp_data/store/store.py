@@ -63,7 +63,7 @@ from ldp_data.store._direct import DirectAppender, DirectReader, EncodedRows, Fr
 from ldp_data.store._extra import SCORE_PREFIX, column_attrs, drop_column, is_extra, write_column
 from ldp_data.store._frames import frame_encoding_for
 from ldp_data.store._lock import WriterLock
-from ldp_data.store._nodes import NodeWriter
+from ldp_data.store._nodes import NodeWriter, grow_capacity
 from ldp_data.store._prepare import PreparedEpisode, prepare_episode
 from ldp_data.store._table import FLUSH_EVERY, Table, create_columns
 from ldp_data.store._text import TextColumn, create_text_column
@@ -635,7 +635,7 @@ class Store:
             arr = self._data_array(name)
             if arr.shape[0] < stop:
                 block = arr.shards[0] if arr.shards else arr.chunks[0]
-                arr.resize((_grow(arr.shape[0], stop, block), *arr.shape[1:]))
+                arr.resize((grow_capacity(arr.shape[0], stop, block), *arr.shape[1:]))
             appender = self._appender(name, arr)
             if appender is not None:
                 direct.append((appender, streams.get(name)))
@@ -651,7 +651,7 @@ class Store:
         i = self.info.commit.n_episodes
         ends = self._meta_array("episode_ends")
         if ends.shape[0] < i + 1:
-            ends.resize((_grow(ends.shape[0], i + 1, ends.chunks[0]),))
+            ends.resize((grow_capacity(ends.shape[0], i + 1, ends.chunks[0]),))
         now = self._group is None  # in a group the files at the ends are written when it commits
         ends_app = self._appender("meta/episode_ends", ends)
         if ends_app is not None:
@@ -1010,13 +1010,6 @@ def read_info(root: zarr.Group, path: str) -> StoreInfo:
             f"{', '.join(map(str, READABLE_VERSIONS))}; upgrade ldp-data"
         )
     return StoreInfo.model_validate(raw)
-
-
-def _grow(capacity: int, needed: int, chunk: int) -> int:
-    """New capacity for an array that must hold ``needed`` rows: grow by half, chunk-aligned, so
-    appends resize (a metadata write) rarely. Rows past the committed count are not data."""
-    target = max(needed, int(capacity * 1.5))
-    return -(-target // chunk) * chunk
 
 
 def write_concurrently(writes: list[Any]) -> None:
