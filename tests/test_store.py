@@ -376,15 +376,16 @@ def test_arrays_grow_by_doubling_and_end_as_long_as_their_data(tmp_path: Path, m
     closed store's arrays are exactly as long as the data, every row read back."""
     import zarr
 
+    from ldp_data.store import store as store_module
     from ldp_data.store._nodes import GROW_MIN_ROWS, grow_capacity
 
     assert grow_capacity(0, 10, 256) == GROW_MIN_ROWS
     assert grow_capacity(2048, 2049, 256) == 4096 and grow_capacity(4096, 9000, 256) == 9216
     assert grow_capacity(0, 5, 3000) == 3000 and grow_capacity(3000, 3001, 3000) == 6000
     resized: dict[str, int] = {}
-    real = zarr.Array.resize
-    monkeypatch.setattr(zarr.Array, "resize",
-                        lambda self, shape: (resized.__setitem__(self.path, resized.get(self.path, 0) + 1), real(self, shape))[1])
+    real = store_module.resize
+    monkeypatch.setattr(store_module, "resize",
+                        lambda arr, shape: (resized.__setitem__(arr.path, resized.get(arr.path, 0) + 1), real(arr, shape))[1])
     eps = [make_episode(100, seed, key=f"ep{seed}") for seed in range(60)]
     with Store.create(tmp_path / "s.zarr") as st, st.grouped_commits():
         for ep in eps:

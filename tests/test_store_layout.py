@@ -300,3 +300,47 @@ def test_nodes_are_those_zarr_writes(tmp_path: Path) -> None:
         assert st.n_episodes == 1 and st.episodes()[0].length == 5
     root = zarr.open_group(str(tmp_path / "s.zarr"), mode="r")
     assert root["meta/episodes/length"][:].tolist() == [5]
+
+
+@pytest.mark.parametrize("kind", ["sharded", "chunked", "flat", "dotted"])
+def test_resize_is_zarr_s_resize(tmp_path: Path, kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``_nodes.resize`` (a store's array growth and its close's trim, written straight) leaves
+    the very files zarr's ``Array.resize`` leaves — the same ``zarr.json`` bytes, the chunk (or
+    shard) files wholly past a shrunk end gone, the one holding the new end kept — growing and
+    shrinking, for shards, chunks, a 1-D array and ``.``-separated chunk keys; the array object
+    answers the new shape, and the rows that stay read back. A read-only array is refused as
+    zarr refuses it."""
+    import zarr
+    from zarr.storage import LocalStore
+
+    from ldp_data.store._nodes import resize
+
+    rng = np.random.default_rng(7)
+    kw: dict = {"sharded": dict(shape=(40, 3, 2), chunks=(1, 3, 2), shards=(8, 3, 2)),
+                "chunked": dict(shape=(40, 5), chunks=(6, 5)),
+                "flat": dict(shape=(40,), chunks=(16,)),
+                "dotted": dict(shape=(40, 2), chunks=(4, 2), chunk_key_encoding={"name": "default", "separator": "."})}[kind]
+    data = rng.integers(0, 99, kw["shape"]).astype(np.int32)
+
+    def files(root: Path) -> dict[str, bytes]:
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    arrays = {}
+    for side in ("zarr", "ours"):
+        a = zarr.create_array(str(tmp_path / side), dtype=np.int32, fill_value=0, zarr_format=3, **kw)
+        a[:] = data
+        arrays[side] = a
+    for n in (23, 100, 9, 9, 64):
+        shape = (n, *kw["shape"][1:])
+        arrays["zarr"].resize(shape)
+        with monkeypatch.context() as m:  # written straight, not handed to zarr
+            m.setattr(zarr.Array, "resize", lambda *a: pytest.fail("went to zarr's resize"))
+            resize(arrays["ours"], shape)
+        assert files(tmp_path / "ours") == files(tmp_path / "zarr"), n
+        assert arrays["ours"].shape == shape
+        reopened = zarr.open_array(str(tmp_path / "ours"), mode="r")
+        np.testing.assert_array_equal(reopened[:9], data[:9])
+        assert reopened.shape == shape
+    read_only = zarr.open_array(LocalStore(str(tmp_path / "ours"), read_only=True), mode="r")
+    with pytest.raises(Exception, match="read"):  # noqa: B017 - zarr's own error, whatever its class
+        resize(read_only, (5, *kw["shape"][1:]))

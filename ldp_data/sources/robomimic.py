@@ -90,13 +90,12 @@ class _Opened:
     most of what the check costs (a demo's ~18 datasets, ~50 us each) and the read asked for
     several twice (the observation keys' walk, then each key)."""
 
-    __slots__ = ("group", "_items", "_shapes", "_names")
+    __slots__ = ("group", "_items", "_shapes")
 
     def __init__(self, group: Any) -> None:
         self.group = group
         self._items: dict[str, Any] = {}
         self._shapes: dict[str, tuple[int, ...]] = {}
-        self._names: dict[str, frozenset[str] | None] = {}
 
     def get(self, path: str) -> Any:
         """``group[path]``."""
@@ -106,19 +105,10 @@ class _Opened:
         return item
 
     def has(self, path: str) -> bool:
-        """``path in group``: from each parent group's names, listed once (asking HDF5 whether a
-        path exists looks up every object on it, ~35 us a member)."""
-        if path in self._items:
-            return True
-        parent, _, name = path.rpartition("/")
-        if parent not in self._names:
-            if parent and not self.has(parent):
-                self._names[parent] = None
-            else:
-                item = self.get(parent) if parent else self.group
-                self._names[parent] = frozenset(item) if isinstance(item, h5py.Group) else None
-        names = self._names[parent]
-        return names is not None and name in names
+        """``path in group``. (Not from each parent group's names, listed once: ~0.3 ms a demo
+        faster, but HDF5 kept memory for every group iterated after it was closed — a writer's
+        peak RSS over 540 demos went from 136 to 214 MB.)"""
+        return path in self._items or has(self.group, path)
 
     def shape(self, path: str) -> tuple[int, ...]:
         """``group[path].shape`` (a dataset's), asked of HDF5 once."""

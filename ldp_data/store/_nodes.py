@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import functools
 import json
+import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -93,4 +95,54 @@ def grow_capacity(capacity: int, needed: int, block: int) -> int:
     of its 2.5 s.)"""
     target = max(needed, 2 * capacity, GROW_MIN_ROWS)
     return -(-target // block) * block
+
+
+def resize(arr: Any, shape: tuple[int, ...]) -> None:
+    """``arr.resize(shape)`` along its first axis, for an array on local disk written straight:
+    the chunk (or shard) files wholly past a shrunk end removed by listing the array's
+    directory, then its ``zarr.json`` made by zarr-python's own metadata (``update_shape``) and
+    replaced atomically, as zarr's resize does. zarr's resize costs ~1 ms of CPU (its event loop,
+    and on a shrink a delete for every chunk position past the end, whether there is a file or
+    not); a store's close trims ~45 arrays. Anything else — another store, other axes, a
+    read-only store, chunk keys other than zarr's default — goes to ``arr.resize``."""
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.storage import LocalStore
+
+    meta = arr.metadata
+    store = arr.store
+    shape = tuple(int(n) for n in shape)
+    encoding = getattr(meta, "chunk_key_encoding", None)
+    if (not isinstance(store, LocalStore) or store.read_only or getattr(meta, "zarr_format", None) != 3
+            or getattr(encoding, "name", None) != "default" or len(shape) != len(meta.shape)
+            or shape[1:] != tuple(meta.shape[1:])):
+        arr.resize(shape)
+        return
+    node = Path(store.root) / arr.path
+    new = meta.update_shape(shape)
+    if shape[0] < meta.shape[0]:
+        block = int(meta.chunk_grid.chunk_shape[0])  # the files' rows: a shard's where sharded
+        _remove_chunks_from(node, -(-shape[0] // block), encoding.separator)
+    body = new.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
+    tmp = node / f".zarr.json.{os.getpid()}.tmp"
+    tmp.write_bytes(body)
+    os.replace(tmp, node / "zarr.json")
+    object.__setattr__(arr.async_array, "metadata", new)  # as zarr's own resize updates it
+
+
+def _remove_chunks_from(node: Path, first: int, sep: str) -> None:
+    """Remove the chunk files of ``node`` (an array's directory) from first-axis index ``first``
+    on: ``c/<i>/...`` with the ``/`` separator, ``c.<i>....`` with ``.``."""
+    base = node / "c" if sep == "/" else node
+    try:
+        entries = list(os.scandir(base))
+    except FileNotFoundError:
+        return  # no chunk written yet
+    for e in entries:
+        name = e.name if sep == "/" else (e.name.split(".")[1] if e.name.startswith("c.") else "")
+        if not name.isdigit() or int(name) < first:
+            continue
+        if e.is_dir(follow_symlinks=False):
+            shutil.rmtree(e.path)
+        else:
+            os.unlink(e.path)
 

@@ -20,7 +20,7 @@ import zarr
 
 from ldp_data.models import EpisodeRecord
 from ldp_data.store import _extra
-from ldp_data.store._nodes import NodeWriter
+from ldp_data.store._nodes import NodeWriter, resize
 from ldp_data.store._text import TextColumn, create_text_column, read_concurrently
 
 ROW_CHUNK = 1024
@@ -208,7 +208,7 @@ class Table:
                 continue
             arr = self._array(name)
             if arr.shape[0] < hi:
-                arr.resize((_capacity(hi),))
+                resize(arr, (_capacity(hi),))
             writes.append((arr, slice(lo, hi), np.asarray(vals, dtype=dtype)))
         return writes
 
@@ -272,7 +272,7 @@ class Table:
                 continue
             arr = self.group[name]
             if arr.shape[0] > self.n:
-                arr.resize((self.n,))
+                resize(arr, (self.n,))
         _extra.truncate(self.group, self.n)  # a derived value never outlives its episode
 
 

@@ -27,7 +27,7 @@ from zarr.core.sync import sync
 from ldp_data.errors import StoreError
 from ldp_data.models import TextColumnAttrs
 from ldp_data.store._direct import DirectAppender, supported
-from ldp_data.store._nodes import NodeWriter, grow_capacity
+from ldp_data.store._nodes import NodeWriter, grow_capacity, resize
 
 TEXT_ATTR = "ldp_data_text"
 BYTES_CHUNK = 65536  # bytes per chunk: an append rewrites (at most) one such chunk
@@ -152,7 +152,7 @@ class TextColumn:
         blob, ranges = encode(values, start)
         new_end = start + len(blob)
         if self.data.shape[0] < new_end:
-            self.data.resize((grow_capacity(self.data.shape[0], new_end, BYTES_CHUNK),))
+            resize(self.data, (grow_capacity(self.data.shape[0], new_end, BYTES_CHUNK),))
         need = int(ids.max()) + 1 if ids.size else 0
         if need > self.ranges.shape[0]:
             grown = np.zeros((max(need, self.ranges.shape[0] * 3 // 2 + 16), 2), dtype=np.int64)
@@ -164,7 +164,7 @@ class TextColumn:
         self.rows = max(self.rows, need)
         self.end = new_end
         if self.offsets.shape[0] < need:
-            self.offsets.resize((grow_capacity(self.offsets.shape[0], need, OFFSETS_CHUNK), 2))
+            resize(self.offsets, (grow_capacity(self.offsets.shape[0], need, OFFSETS_CHUNK), 2))
         return blob, ranges, start
 
     def append(self, values: list[str], *, flush: bool = True) -> list[Any]:
@@ -224,6 +224,6 @@ class TextColumn:
         self.rows = rows
         self.end = int(self.ranges[:rows, 1].max()) if rows else 0
         if self.offsets.shape[0] > rows:
-            self.offsets.resize((rows, 2))
+            resize(self.offsets, (rows, 2))
         if self.data.shape[0] > self.end:
-            self.data.resize((self.end,))
+            resize(self.data, (self.end,))

@@ -63,7 +63,7 @@ from ldp_data.store._direct import DirectAppender, DirectReader, EncodedRows, Fr
 from ldp_data.store._extra import SCORE_PREFIX, column_attrs, drop_column, is_extra, write_column
 from ldp_data.store._frames import frame_encoding_for
 from ldp_data.store._lock import WriterLock
-from ldp_data.store._nodes import NodeWriter, grow_capacity
+from ldp_data.store._nodes import NodeWriter, grow_capacity, resize
 from ldp_data.store._prepare import PreparedEpisode, prepare_episode
 from ldp_data.store._table import FLUSH_EVERY, Table, create_columns
 from ldp_data.store._text import TextColumn, create_text_column
@@ -462,10 +462,10 @@ class Store:
             if name not in self.info.streams:
                 del data[name]
             elif arr.shape[0] > n_steps:
-                arr.resize((n_steps, *arr.shape[1:]))
+                resize(arr, (n_steps, *arr.shape[1:]))
         ends = self._root["meta/episode_ends"]
         if ends.shape[0] > self.info.commit.n_episodes:
-            ends.resize((self.info.commit.n_episodes,))
+            resize(ends, (self.info.commit.n_episodes,))
         self.table.truncate()
         # The chunk (or shard) holding the last committed row may still hold bytes of an undone
         # write past it; rows up to its end are rewritten with fill when an episode lacks them.
@@ -635,7 +635,7 @@ class Store:
             arr = self._data_array(name)
             if arr.shape[0] < stop:
                 block = arr.shards[0] if arr.shards else arr.chunks[0]
-                arr.resize((grow_capacity(arr.shape[0], stop, block), *arr.shape[1:]))
+                resize(arr, (grow_capacity(arr.shape[0], stop, block), *arr.shape[1:]))
             appender = self._appender(name, arr)
             if appender is not None:
                 direct.append((appender, streams.get(name)))
@@ -651,7 +651,7 @@ class Store:
         i = self.info.commit.n_episodes
         ends = self._meta_array("episode_ends")
         if ends.shape[0] < i + 1:
-            ends.resize((grow_capacity(ends.shape[0], i + 1, ends.chunks[0]),))
+            resize(ends, (grow_capacity(ends.shape[0], i + 1, ends.chunks[0]),))
         now = self._group is None  # in a group the files at the ends are written when it commits
         ends_app = self._appender("meta/episode_ends", ends)
         if ends_app is not None:
