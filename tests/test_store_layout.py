@@ -344,3 +344,31 @@ def test_resize_is_zarr_s_resize(tmp_path: Path, kind: str, monkeypatch: pytest.
     read_only = zarr.open_array(LocalStore(str(tmp_path / "ours"), read_only=True), mode="r")
     with pytest.raises(Exception, match="read"):  # noqa: B017 - zarr's own error, whatever its class
         resize(read_only, (5, *kw["shape"][1:]))
+
+
+def test_resize_falls_back_to_zarr_where_it_cannot_write_straight(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``_nodes.resize`` hands an array it does not write straight to zarr's own resize: one in
+    memory, a resize along another axis, and one whose metadata lacks what it uses (another
+    zarr-python), which leaves no file touched before zarr resizes it."""
+    import zarr
+    from zarr.core.metadata.v3 import ArrayV3Metadata
+    from zarr.storage import MemoryStore
+
+    from ldp_data.store._nodes import resize
+
+    calls: list[tuple[int, ...]] = []
+    real = zarr.Array.resize
+    monkeypatch.setattr(zarr.Array, "resize", lambda self, shape: (calls.append(tuple(shape)), real(self, shape))[1])
+    mem = zarr.create_array(MemoryStore(), shape=(10, 2), chunks=(4, 2), dtype=np.int16, fill_value=0, zarr_format=3)
+    resize(mem, (20, 2))
+    disk = zarr.create_array(str(tmp_path / "a"), shape=(10, 2), chunks=(4, 2), dtype=np.int16, fill_value=0,
+                             zarr_format=3)
+    disk[:] = np.arange(20, dtype=np.int16).reshape(10, 2)
+    resize(disk, (10, 3))
+    assert calls == [(20, 2), (10, 3)] and mem.shape == (20, 2) and disk.shape == (10, 3)
+    monkeypatch.setattr(ArrayV3Metadata, "update_shape", lambda self, shape: (_ for _ in ()).throw(AttributeError("x")))
+    before = {p: p.read_bytes() for p in (tmp_path / "a").rglob("*") if p.is_file()}
+    monkeypatch.setattr(zarr.Array, "resize", lambda self, shape: calls.append(tuple(shape)))
+    resize(disk, (4, 3))
+    assert calls[-1] == (4, 3)
+    assert {p: p.read_bytes() for p in (tmp_path / "a").rglob("*") if p.is_file()} == before

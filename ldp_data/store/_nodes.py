@@ -118,11 +118,16 @@ def resize(arr: Any, shape: tuple[int, ...]) -> None:
         arr.resize(shape)
         return
     node = Path(store.root) / arr.path
-    new = meta.update_shape(shape)
-    if shape[0] < meta.shape[0]:
+    try:  # zarr-python's own metadata objects: nothing on disk is touched before they are made
+        new = meta.update_shape(shape)
+        body = new.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
         block = int(meta.chunk_grid.chunk_shape[0])  # the files' rows: a shard's where sharded
+        arr.async_array  # noqa: B018 - where the new metadata goes
+    except (AttributeError, KeyError, TypeError):  # another zarr-python's internals: its own resize
+        arr.resize(shape)
+        return
+    if shape[0] < meta.shape[0]:
         _remove_chunks_from(node, -(-shape[0] // block), encoding.separator)
-    body = new.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
     tmp = node / f".zarr.json.{os.getpid()}.tmp"
     tmp.write_bytes(body)
     os.replace(tmp, node / "zarr.json")
