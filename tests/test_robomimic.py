@@ -321,8 +321,9 @@ def test_demo_members_answer_as_h5py_and_open_once(tmp_path: Path, monkeypatch: 
         for p in ("actions", "obs", "obs/eef", "obs/arm", "obs/arm/joints", "obs/arm/nope", "obs/nope/x",
                   "actions/x", "obs/gone", "nope", "next_obs/arm/joints"):
             assert o.has(p) == (p in g), p
-        assert [k for k, _ in o.flat("obs")] == [k for k, _ in robomimic.flat_datasets(g["obs"])
-                                                 if k != "gone"] == ["arm/joints", "eef"]
+        flat = o.flat("obs")
+        assert [k for k, _ in flat] == ["arm/joints", "eef"]  # the dangling link left out
+        assert [ds.name for _, ds in flat] == ["/data/demo_0/obs/arm/joints", "/data/demo_0/obs/eef"]
 
     opened: list[tuple[str, str]] = []
     real = robomimic.child

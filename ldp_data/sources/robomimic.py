@@ -40,18 +40,6 @@ _OPERATOR_RE = re.compile(r"^(better|okay|worse)_operator_(\d+)$")
 MAX_STEPS = 100_000_000  # more steps than any real demo: a larger declared length is a corrupt header
 
 
-def flat_datasets(g: h5py.Group, prefix: str = "") -> list[tuple[str, h5py.Dataset]]:
-    """Every dataset below ``g`` as ``(relative/path, dataset)``, nested groups flattened."""
-    out: list[tuple[str, h5py.Dataset]] = []
-    for name, item in g.items():
-        rel = f"{prefix}{name}"
-        if isinstance(item, h5py.Group):
-            out.extend(flat_datasets(item, rel + "/"))
-        elif isinstance(item, h5py.Dataset):
-            out.append((rel, item))
-    return out
-
-
 def child(g: h5py.Group, name: str) -> Any:
     """``g[name]`` without most of h5py's per-lookup cost (~40 of ~90 us: link-access lists,
     the object-type query), which a 150-step demo pays ~30 times to check and again to read."""
@@ -118,7 +106,8 @@ class _Opened:
         return shape
 
     def flat(self, path: str) -> list[tuple[str, h5py.Dataset]]:
-        """:func:`flat_datasets` of the group at ``path``, its members opened here (and kept)."""
+        """Every dataset below the group at ``path`` as ``(relative/path, dataset)``, nested
+        groups flattened, in the group's order; its members opened here (and kept)."""
         out: list[tuple[str, h5py.Dataset]] = []
         for name in self.get(path):  # names only: iterating a group opens nothing
             try:
