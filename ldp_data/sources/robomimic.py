@@ -570,15 +570,25 @@ def read_dataset(ds: h5py.Dataset, tail: h5py.Dataset | None = None) -> np.ndarr
     return arr if tail is None else np.concatenate([arr, tail[-1:]], axis=0)  # type: ignore[no-any-return]
 
 
+def _gzip_row_chunks(ds: h5py.Dataset) -> int | None:
+    """The rows in each of ``ds``'s chunks where its raw chunks can be inflated here — gzip its
+    only filter, chunked along its first axis alone, numbers in this machine's byte order —
+    else None."""
+    chunks = ds.chunks
+    if (chunks is None or ds.ndim < 1 or set(ds._filters) != {"gzip"} or tuple(chunks[1:]) != tuple(ds.shape[1:])
+            or ds.dtype.kind not in "biuf" or ds.dtype.byteorder == ">"):
+        return None
+    return int(chunks[0])
+
+
 def _read_gzip_rows(ds: h5py.Dataset, tail: h5py.Dataset | None) -> np.ndarray | None:
     """:func:`read_dataset`'s threaded path, or None where it does not apply."""
-    chunks = ds.chunks
-    if (chunks is None or ds.nbytes < _INFLATE_MIN_BYTES or set(ds._filters) != {"gzip"} or ds.ndim < 1
-            or tuple(chunks[1:]) != tuple(ds.shape[1:]) or ds.dtype.kind not in "biuf" or ds.dtype.byteorder == ">"):
+    rows = _gzip_row_chunks(ds) if ds.nbytes >= _INFLATE_MIN_BYTES else None
+    if rows is None:
         return None
     if tail is not None and (tail.dtype != ds.dtype or tuple(tail.shape[1:]) != tuple(ds.shape[1:]) or not tail.shape[0]):
         return None
-    n, rows = int(ds.shape[0]), int(chunks[0])
+    n = int(ds.shape[0])
     count = -(-n // rows)
     raw = _raw_chunks(ds, count, rows)
     if raw is None:
@@ -620,11 +630,10 @@ def _last_row_into(ds: h5py.Dataset, out: np.ndarray) -> bool:
     for h5py's ``ds[-1]`` of an 84x84 frame); False, with ``out`` untouched, where ``ds`` is not
     gzip-only, chunked along its first axis with ``out``'s row shape and dtype, or its last
     chunk is missing or was stored unfiltered."""
-    chunks = ds.chunks
-    if (chunks is None or set(ds._filters) != {"gzip"} or ds.dtype != out.dtype
-            or tuple(chunks[1:]) != out.shape or tuple(ds.shape[1:]) != out.shape):
+    rows = _gzip_row_chunks(ds)
+    if rows is None or ds.dtype != out.dtype or tuple(ds.shape[1:]) != out.shape:
         return False
-    n, rows = int(ds.shape[0]), int(chunks[0])
+    n = int(ds.shape[0])
     start = (n - 1) // rows * rows
     try:
         mask, raw = ds.id.read_direct_chunk((start, *(0,) * out.ndim))

@@ -1,4 +1,5 @@
-"""Empty zarr v3 groups and arrays written straight as their ``zarr.json``, for a new store.
+"""zarr v3 nodes written straight as their ``zarr.json``: a new store's empty groups and
+arrays (:class:`NodeWriter`), and array resizes (:func:`resize`, :func:`grow_capacity`).
 
 A new store has ~50 nodes (its episode table alone: 8 plain columns and 11 text columns of a
 group and two arrays each). zarr-python spends ~2 ms of CPU on each ``create_array`` (its
@@ -122,7 +123,7 @@ def resize(arr: Any, shape: tuple[int, ...]) -> None:
         new = meta.update_shape(shape)
         body = new.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
         block = int(meta.chunk_grid.chunk_shape[0])  # the files' rows: a shard's where sharded
-        arr.async_array  # noqa: B018 - where the new metadata goes
+        holder = arr.async_array  # where the new metadata goes
     except (AttributeError, KeyError, TypeError):  # another zarr-python's internals: its own resize
         arr.resize(shape)
         return
@@ -131,7 +132,7 @@ def resize(arr: Any, shape: tuple[int, ...]) -> None:
     tmp = node / f".zarr.json.{os.getpid()}.tmp"
     tmp.write_bytes(body)
     os.replace(tmp, node / "zarr.json")
-    object.__setattr__(arr.async_array, "metadata", new)  # as zarr's own resize updates it
+    object.__setattr__(holder, "metadata", new)  # as zarr's own resize updates it
 
 
 def _remove_chunks_from(node: Path, first: int, sep: str) -> None:

@@ -20,7 +20,7 @@ import zarr
 
 from ldp_data.models import EpisodeRecord
 from ldp_data.store import _extra
-from ldp_data.store._nodes import NodeWriter, resize
+from ldp_data.store._nodes import NodeWriter, grow_capacity, resize
 from ldp_data.store._text import TextColumn, create_text_column, read_concurrently
 
 ROW_CHUNK = 1024
@@ -208,7 +208,7 @@ class Table:
                 continue
             arr = self._array(name)
             if arr.shape[0] < hi:
-                resize(arr, (_capacity(hi),))
+                resize(arr, (grow_capacity(arr.shape[0], hi, ROW_CHUNK),))
             writes.append((arr, slice(lo, hi), np.asarray(vals, dtype=dtype)))
         return writes
 
@@ -275,9 +275,6 @@ class Table:
                 resize(arr, (self.n,))
         _extra.truncate(self.group, self.n)  # a derived value never outlives its episode
 
-
-def _capacity(n: int) -> int:
-    return ((n + ROW_CHUNK - 1) // ROW_CHUNK) * ROW_CHUNK
 
 
 FLUSH_EVERY = 64  # pending rows kept in the commit record before the columns are written
