@@ -17,6 +17,11 @@ from ldp_data.store._direct import supported
 
 from .test_store import make_episode
 
+
+def file_bytes(root: Path) -> dict[str, bytes]:
+    """Every file under ``root``, by relative path, with its bytes."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
 IMG = "obs/agentview_image"
 
 
@@ -187,7 +192,7 @@ def test_parallel_chunk_encoding_writes_the_same_bytes(tmp_path: Path, monkeypat
                 for e in eps:
                     st.append_episode(e)
             root = p / "data" / "obs" / "agentview_image" / "c"
-            files[threads] = {f.relative_to(root): f.read_bytes() for f in sorted(root.rglob("*")) if f.is_file()}
+            files[threads] = file_bytes(root)
             np.testing.assert_array_equal(Store.open(p).array(IMG)[:], _frames(eps))
         assert len(files[1]) >= 2 and files[1] == files[2], kw
 
@@ -286,11 +291,8 @@ def test_nodes_are_those_zarr_writes(tmp_path: Path) -> None:
     zarr.open_group(str(direct), mode="a", zarr_format=3)
     empty_nodes(NodeWriter(direct))
 
-    def files(root: Path) -> dict[str, bytes]:
-        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
-
-    want = files(by_zarr)
-    assert len(want) >= 50 and files(direct) == want
+    want = file_bytes(by_zarr)
+    assert len(want) >= 50 and file_bytes(direct) == want
     with pytest.raises(ValueError, match="empty arrays only"):
         NodeWriter(direct).create_array("x", shape=(3,), dtype=np.int64, chunks=(4,), fill_value=0)
 
@@ -322,9 +324,6 @@ def test_resize_is_zarr_s_resize(tmp_path: Path, kind: str, monkeypatch: pytest.
                 "dotted": dict(shape=(40, 2), chunks=(4, 2), chunk_key_encoding={"name": "default", "separator": "."})}[kind]
     data = rng.integers(0, 99, kw["shape"]).astype(np.int32)
 
-    def files(root: Path) -> dict[str, bytes]:
-        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
-
     arrays = {}
     for side in ("zarr", "ours"):
         a = zarr.create_array(str(tmp_path / side), dtype=np.int32, fill_value=0, zarr_format=3, **kw)
@@ -336,7 +335,7 @@ def test_resize_is_zarr_s_resize(tmp_path: Path, kind: str, monkeypatch: pytest.
         with monkeypatch.context() as m:  # written straight, not handed to zarr
             m.setattr(zarr.Array, "resize", lambda *a: pytest.fail("went to zarr's resize"))
             resize(arrays["ours"], shape)
-        assert files(tmp_path / "ours") == files(tmp_path / "zarr"), n
+        assert file_bytes(tmp_path / "ours") == file_bytes(tmp_path / "zarr"), n
         assert arrays["ours"].shape == shape
         reopened = zarr.open_array(str(tmp_path / "ours"), mode="r")
         np.testing.assert_array_equal(reopened[:9], data[:9])
@@ -367,8 +366,8 @@ def test_resize_falls_back_to_zarr_where_it_cannot_write_straight(tmp_path: Path
     resize(disk, (10, 3))
     assert calls == [(20, 2), (10, 3)] and mem.shape == (20, 2) and disk.shape == (10, 3)
     monkeypatch.setattr(ArrayV3Metadata, "update_shape", lambda self, shape: (_ for _ in ()).throw(AttributeError("x")))
-    before = {p: p.read_bytes() for p in (tmp_path / "a").rglob("*") if p.is_file()}
+    before = file_bytes(tmp_path / "a")
     monkeypatch.setattr(zarr.Array, "resize", lambda self, shape: calls.append(tuple(shape)))
     resize(disk, (4, 3))
     assert calls[-1] == (4, 3)
-    assert {p: p.read_bytes() for p in (tmp_path / "a").rglob("*") if p.is_file()} == before
+    assert file_bytes(tmp_path / "a") == before
