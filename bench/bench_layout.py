@@ -319,8 +319,8 @@ def ingest_child(srcs: list[str], store: str, layout: dict) -> None:
     workers = layout.get("workers")
     factories = iter_factories(srcs, functools.partial(RobomimicSource, options=RobomimicOptions()))
     t = time.perf_counter()
-    with _DescendantRss() as worker_rss:
-        start_early(factories, workers)  # as `ingest robomimic` does, before it opens the store
+    start_early(factories, workers)  # as `ingest robomimic` does, before it opens the store (and
+    with _DescendantRss() as worker_rss:  # before this starts a thread: it may fork the workers then)
         with Store.create(store, **kw) as st:
             s = ingest_sources(st, factories, command="bench", args={}, workers=workers)
     print(json.dumps({"seconds": time.perf_counter() - t, "steps": s.steps_added,

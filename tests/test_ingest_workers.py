@@ -5,6 +5,7 @@ file still fails the whole command with one line naming file, episode and field.
 from __future__ import annotations
 
 import functools
+import sys
 from pathlib import Path
 
 import h5py
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 
 from ldp_data.errors import SourceFieldError
+from ldp_data.sources import _parallel
 from ldp_data.sources.base import ingest_sources, iter_factories
 from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
 from ldp_data.store import Store
@@ -370,7 +372,7 @@ def test_auto_workers(files: list[Path], serial: tuple, tmp_path: Path, threshol
     one reader thread below; the same store either way."""
     import os
 
-    from ldp_data.sources import _parallel, base
+    from ldp_data.sources import base
 
     cpus = len(os.sched_getaffinity(0))
     assert base.auto_workers(base.AUTO_PROCESS_EPISODES - 1) == 1
@@ -384,26 +386,94 @@ def test_auto_workers(files: list[Path], serial: tuple, tmp_path: Path, threshol
     assert _contents(tmp_path / "auto.zarr") == serial[1]
 
 
-def test_start_early_only_starts_the_fork_server(files: list[Path], serial: tuple, tmp_path: Path) -> None:
-    """The CLI starts the workers' fork server before it opens the store (``start_early``); the
-    ingest then uses it and gives the serial store. A file that is not there fails there, with
-    the ingest's own one-line error."""
+def test_start_early_in_a_threaded_process_only_starts_the_fork_server(files: list[Path], serial: tuple,
+                                                                     tmp_path: Path) -> None:
+    """Called where another thread runs, ``start_early`` forks nothing (a thread may hold a lock
+    the child would need): it starts the workers' fork server, and the ingest then uses it and
+    gives the serial store. A file that is not there fails there, with the ingest's own
+    one-line error."""
+    import threading
+
     from ldp_data.errors import SourceError
     from ldp_data.sources.base import start_early
 
     factories = iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=RobomimicOptions()))
-    start_early(factories, 2)
-    start_early(factories, None)  # 8 demos: one reader thread, nothing to start
-    with Store.create(tmp_path / "early.zarr", frames_per_chunk=4) as st:
-        ingest_sources(st, factories, command="ingest robomimic", args={}, workers=2)
+    done = threading.Event()
+    other = threading.Thread(target=done.wait, daemon=True)
+    other.start()
+    try:
+        assert not _parallel.can_fork_now()
+        start_early(factories, 2)
+        assert _parallel._FORKED is None
+        start_early(factories, None)  # 8 demos: one reader thread, nothing to start
+        with Store.create(tmp_path / "early.zarr", frames_per_chunk=4) as st:
+            ingest_sources(st, factories, command="ingest robomimic", args={}, workers=2)
+    finally:
+        done.set()
+        other.join()
     assert _contents(tmp_path / "early.zarr") == serial[1]
     with pytest.raises(SourceError, match=r"nope\.hdf5: no such file"):
         start_early(iter_factories([str(tmp_path / "nope.hdf5")], RobomimicSource), None)
 
 
+_EARLY_INGEST = """
+import functools, json, os, sys, threading
+from ldp_data.sources import _parallel
+from ldp_data.sources.base import ingest_sources, iter_factories, start_early
+from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
+
+def children():
+    me = os.getpid()
+    out = set()
+    for t in os.listdir(f"/proc/{me}/task"):
+        with open(f"/proc/{me}/task/{t}/children") as fh:
+            out |= {int(c) for c in fh.read().split()}
+    return sorted(out)
+
+if __name__ == "__main__":
+    store, early, workers, *files = sys.argv[1:]
+    factories = iter_factories(files, functools.partial(RobomimicSource, options=RobomimicOptions()))
+    start_early(factories, int(early))
+    forked = list(_parallel._FORKED.procs) if _parallel._FORKED is not None else []
+    at_start = children()
+    from ldp_data.store import Store
+    with Store.create(store, frames_per_chunk=4) as st:
+        ingest_sources(st, factories, command="ingest robomimic", args={}, workers=int(workers))
+    print(json.dumps({"forked": sorted(p.pid for p in forked), "at_start": at_start, "left": children(),
+                      "forked_alive": [p.is_alive() for p in forked]}))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers are forked from the writer on Linux only")
+@pytest.mark.parametrize(("early", "workers"), [(2, 2), (2, 3)])
+def test_start_early_forks_the_workers_from_a_single_threaded_writer(files: list[Path], serial: tuple,
+                                                                     tmp_path: Path, early: int, workers: int) -> None:
+    """In a process that runs one thread (the CLI, before it opens the store), ``start_early``
+    forks the worker processes from it: no fork server, no imports again. The ingest hands
+    them their work and gives the serial store, and they are gone once it ends. Forked for
+    another number of workers than the ingest then asks for, they are let go and the ingest
+    starts its own (from the fork server) — the same store."""
+    import json
+    import subprocess
+
+    script = tmp_path / "early.py"
+    script.write_text(_EARLY_INGEST)
+    out = subprocess.run([sys.executable, str(script), str(tmp_path / "s.zarr"), str(early), str(workers),
+                          *map(str, files)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-3000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert len(got["forked"]) == 2 and got["at_start"] == got["forked"]  # this process's only children
+    assert got["forked_alive"] == [False, False]
+    if workers == early:
+        assert got["left"] == []  # no fork server was started beside them
+    else:
+        assert got["left"]  # the fork server the ingest's own workers came from
+    assert _contents(tmp_path / "s.zarr") == serial[1]
+
+
 _SLOW_WRITER = """
 import functools, sys, time
-from ldp_data.sources.base import ingest_sources, iter_factories
+from ldp_data.sources.base import ingest_sources, iter_factories, start_early
 from ldp_data.sources.robomimic import RobomimicOptions, RobomimicSource
 from ldp_data.store import Store
 import ldp_data.store.store as S
@@ -414,16 +484,20 @@ def slow(self, ep):
 
 if __name__ == "__main__":
     S.Store.append_episode = slow
-    files = sys.argv[2:]
+    early, files = sys.argv[2] == "early", sys.argv[3:]
+    factories = iter_factories(files, functools.partial(RobomimicSource, options=RobomimicOptions()))
+    if early:
+        start_early(factories, 2)
     with Store.create(sys.argv[1]) as st:
-        ingest_sources(st, iter_factories(files, functools.partial(RobomimicSource, options=RobomimicOptions())),
-                       command="ingest robomimic", args={}, workers=2)
+        ingest_sources(st, factories, command="ingest robomimic", args={}, workers=2)
 """
 
 
-def test_workers_end_when_the_writer_is_killed(files: list[Path], tmp_path: Path) -> None:
+@pytest.mark.parametrize("start", ["early", "late"])
+def test_workers_end_when_the_writer_is_killed(files: list[Path], tmp_path: Path, start: str) -> None:
     """A writer killed (SIGKILL) while its worker processes wait on it: they see it gone and
-    exit, and so does the fork server, instead of waiting for ever."""
+    exit, and so does the fork server, instead of waiting for ever. ``early``: the workers were
+    forked from the writer by ``start_early``; ``late``: they came from the fork server."""
     import signal
     import subprocess
     import sys
@@ -433,13 +507,14 @@ def test_workers_end_when_the_writer_is_killed(files: list[Path], tmp_path: Path
 
     script = tmp_path / "slow_writer.py"
     script.write_text(_SLOW_WRITER)
-    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path / "s.zarr"), *map(str, files)],
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path / "s.zarr"), start, *map(str, files)],
                             stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None and proc.stdout.readline().strip() == "appending"
         time.sleep(0.5)  # the workers fill what they may hold and wait
         helpers = psutil.Process(proc.pid).children(recursive=True)
-        assert len(helpers) >= 3, helpers  # the fork server and two workers (and a resource tracker)
+        # two workers (forked from the writer), or the fork server, two workers and a resource tracker
+        assert len(helpers) == 2 if start == "early" and sys.platform.startswith("linux") else len(helpers) >= 3, helpers
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
         gone, alive = psutil.wait_procs(helpers, timeout=10)

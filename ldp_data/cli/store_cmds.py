@@ -127,7 +127,7 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         )
         args = {"files": [str(f) for f in files], "options": {k: v for k, v in vars(opts).items()}}
         factories = iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=opts))
-        start_early(factories, workers)  # the workers' fork server imports while zarr and the store do
+        start_early(factories, workers)  # forks the workers now, before zarr (and its I/O thread) is imported
         from ldp_data.store import Store
 
         with Store.open_or_create(store, command="ingest robomimic", image_codec=image_codec,

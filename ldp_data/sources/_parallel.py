@@ -14,8 +14,10 @@ so memory stays bounded per worker, whatever the files' size.
 
 ``workers=0`` reads inline (no threads); ``1`` reads on one thread of this process (h5py
 holds the GIL, hashing and zstd do not, so that alone overlaps reading with compressing);
-``N >= 2`` reads on N processes (forked from a fork server, or spawned: nothing of the writer's
-state is inherited).
+``N >= 2`` reads on N processes: forked from this process by :func:`fork_workers` while it still
+runs a single thread (``start_early``, before the store opens: what the CLI does), else from a
+fork server, or spawned. The writer's state after that point (the store, zarr's I/O thread, open
+files) is never inherited.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import multiprocessing as mp
 import os
 import pickle
 import queue
+import sys
 import threading
 from collections.abc import Callable, Generator, Sequence
 from typing import TYPE_CHECKING, Any
@@ -199,25 +202,33 @@ class _Heard:
 
 
 def _context(factories: Sequence[Callable[[], EpisodeSource]]) -> Any:
-    """Where worker processes come from: a fork server where the platform has one, else spawn.
+    """Where worker processes come from when :func:`fork_workers` did not fork them from the
+    writer while it was single-threaded: a fork server where the platform has one, else spawn.
 
     A spawned worker imports what it needs afresh (~0.33 s of CPU each; ~0.75 s while that
     included zarr and the store), the same import on both cores at once while the writer checks
     the files. The fork server is one process that imports it (and the caller's main module)
     once; each worker is then forked from it, a few milliseconds. Like spawn, it never forks the
-    writer itself, whose threads (zarr's I/O loop, the decode pool) a fork would copy mid-step.
+    writer itself, whose threads by now (zarr's I/O loop, the decode pool) a fork would copy
+    mid-step.
     Its preload takes effect when the server starts, on the first ingest of this process; later
     ones reuse that server."""
     if "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
-    modules = ["__main__", "ldp_data.store._prepare", __name__]  # not ldp_data.tasks: its names come with the tasks
+    ctx.set_forkserver_preload(["__main__", *_worker_modules(factories)])
+    return ctx
+
+
+def _worker_modules(factories: Sequence[Callable[[], EpisodeSource]]) -> list[str]:
+    """What a worker process needs imported: ``_prepare``, this module and the sources' modules
+    (not ``ldp_data.tasks``: task names come with the tasks)."""
+    modules = ["ldp_data.store._prepare", __name__]
     for f in factories:
         mod = getattr(getattr(f, "func", f), "__module__", None)
-        if isinstance(mod, str) and mod not in modules:
+        if isinstance(mod, str) and mod not in modules and mod != "__main__":
             modules.append(mod)
-    ctx.set_forkserver_preload(modules)
-    return ctx
+    return modules
 
 
 def _exit_with_the_writer() -> None:
@@ -240,15 +251,105 @@ def _process_main(factories: bytes, tasks: list[Task], out: Any, stop: Any, gate
                   first: dict[str, FrameEncoding] | None = None, first_task: bool = False,
                   spellings: dict[str, str] | None = None) -> None:
     _exit_with_the_writer()
+    _work(factories, tasks, out, stop, gate, inbox, first, first_task, spellings)
+
+
+def _work(factories: bytes, tasks: list[Task], out: Any, stop: Any, gate: _Gate, inbox: Any,
+          first: dict[str, FrameEncoding] | None, first_task: bool, spellings: dict[str, str] | None) -> None:
     heard = _Heard(inbox, first or {}, stop, first_task) if inbox is not None else None
     _produce(pickle.loads(factories), tasks, out, stop, heard, gate, spellings)
     if stop.is_set():  # the writer stopped listening: exit without flushing what it will not read
         out.cancel_join_thread()
 
 
+class _Forked:
+    """Worker processes forked from the writer before it started any thread (:func:`fork_workers`),
+    each waiting for its work: ``(factories, tasks, first encodings, first task?, task spellings,
+    listen?)`` as the first item of its inbox, or ``None`` (not needed: exit)."""
+
+    def __init__(self, n: int) -> None:
+        ctx = mp.get_context("fork")
+        self.stop = ctx.Event()
+        self.queues = [ctx.Queue() for _ in range(n)]  # bounded by the gates
+        self.gates = [_Gate(ctx) for _ in range(n)]
+        self.inboxes = [ctx.Queue() for _ in range(n)]
+        self.procs = [ctx.Process(target=_forked_main, args=(self.queues[w], self.stop, self.gates[w], self.inboxes[w]),
+                                  name=f"ldp-ingest-{w}", daemon=True) for w in range(n)]
+        for p in self.procs:
+            p.start()
+
+    def release(self) -> None:
+        """Tell the workers they are not needed, and wait for them to go."""
+        for box in self.inboxes:
+            box.put(None)
+        for p in self.procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=5)
+        for box in self.inboxes:
+            box.close()
+
+
+def _forked_main(out: Any, stop: Any, gate: _Gate, inbox: Any) -> None:
+    _exit_with_the_writer()
+    job = inbox.get()
+    if job is None:
+        return
+    factories, tasks, first, first_task, spellings, listen = job
+    _work(factories, tasks, out, stop, gate, inbox if listen else None, first, first_task, spellings)
+
+
+_FORKED: _Forked | None = None
+
+
+def can_fork_now() -> bool:
+    """Whether worker processes may be forked from this process now: on Linux, while it runs no
+    thread but its main one (a thread that held a lock at the fork, h5py's or zarr's, would hold
+    it for ever in the child). Native pools such as OpenBLAS's are not Python threads and mend
+    themselves at a fork."""
+    return (sys.platform.startswith("linux") and "fork" in mp.get_all_start_methods()
+            and threading.active_count() == 1)
+
+
+def fork_workers(factories: Sequence[Callable[[], EpisodeSource]], n: int) -> bool:
+    """Fork ``n`` worker processes from this process now, while it is single-threaded
+    (:func:`can_fork_now`), for the next ingest to use (:func:`prepared_episodes` with ``n``
+    workers); returns whether it did. They inherit what this process has imported, the workers'
+    modules first imported here (the writer needs them too), so no process imports them again:
+    a fork server spends ~0.25-0.3 s of CPU on that, ~6 % of an ingest of 6.8k real steps on two
+    cores. Workers forked earlier and not used yet are kept if they are ``n``, else let go."""
+    global _FORKED
+    if _FORKED is not None:
+        if len(_FORKED.procs) == n and all(p.is_alive() for p in _FORKED.procs):
+            return True
+        _FORKED.release()
+        _FORKED = None
+    if n < 2 or not can_fork_now():
+        return False
+    for mod in _worker_modules(factories):
+        importlib.import_module(mod)
+    if not can_fork_now():  # an import started a thread
+        return False
+    _FORKED = _Forked(n)
+    return True
+
+
+def _take_forked(n: int) -> _Forked | None:
+    """The workers :func:`fork_workers` started, for an ingest with ``n`` workers: if they are
+    ``n`` and alive (else they are let go)."""
+    global _FORKED
+    forked, _FORKED = _FORKED, None
+    if forked is not None and not (len(forked.procs) == n and all(p.is_alive() for p in forked.procs)):
+        forked.release()
+        forked = None
+    return forked
+
+
 def start_fork_server(factories: Sequence[Callable[[], EpisodeSource]]) -> None:
-    """Start the fork server :func:`_context` uses, with its preload, without waiting for it."""
-    if _context(factories).get_start_method() == "forkserver":
+    """Start the fork server :func:`_context` uses, with its preload, without waiting for it
+    (not where :func:`fork_workers` has started the workers)."""
+    if _FORKED is None and _context(factories).get_start_method() == "forkserver":
         from multiprocessing import forkserver
 
         forkserver.ensure_running()
@@ -319,6 +420,7 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
     heard: dict[str, FrameEncoding] = encodings() if encodings is not None else {}
     told = bool(heard)  # workers that start with no encodings wait for the first word (_Heard)
     inboxes: list[Any] = []
+    spent: list[Any] = []  # the inboxes sent to: not waited on at exit
     gates: list[_Gate] = []
     if n == 1:
         stop: Any = threading.Event()
@@ -335,15 +437,24 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
                               f"({type(exc).__name__}: {exc}); use --workers 1") from None
         from ldp_data.tasks import TASK_SPELLINGS
 
-        ctx = _context(factories)
-        stop = ctx.Event()
-        queues = [ctx.Queue() for _ in range(n)]  # bounded by the gates
-        gates = [_Gate(ctx) for _ in range(n)]
-        inboxes = [ctx.Queue() for _ in range(n)] if encodings is not None else [None] * n
-        procs = [ctx.Process(target=_process_main, args=(blob, tasks[w::n], queues[w], stop, gates[w], inboxes[w],
-                                                         heard, w == 0, TASK_SPELLINGS),
-                             name=f"ldp-ingest-{w}", daemon=True) for w in range(n)]
-    started = _start(procs)
+        forked = _take_forked(n)
+        if forked is not None:  # forked before the store opened: they wait for their work
+            stop, queues, gates, procs = forked.stop, forked.queues, forked.gates, forked.procs
+            for w, box in enumerate(forked.inboxes):
+                box.put((blob, tasks[w::n], heard, w == 0, TASK_SPELLINGS, encodings is not None))
+            inboxes = forked.inboxes if encodings is not None else [None] * n
+            spent = forked.inboxes
+        else:
+            ctx = _context(factories)
+            stop = ctx.Event()
+            queues = [ctx.Queue() for _ in range(n)]  # bounded by the gates
+            gates = [_Gate(ctx) for _ in range(n)]
+            inboxes = [ctx.Queue() for _ in range(n)] if encodings is not None else [None] * n
+            spent = inboxes
+            procs = [ctx.Process(target=_process_main, args=(blob, tasks[w::n], queues[w], stop, gates[w], inboxes[w],
+                                                             heard, w == 0, TASK_SPELLINGS),
+                                 name=f"ldp-ingest-{w}", daemon=True) for w in range(n)]
+    started = _start([p for p in procs if p.ident is None])
     try:
         yield -1, None, []
         started()
@@ -374,7 +485,7 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
     finally:
         started(raise_error=False)
         stop.set()
-        for box in inboxes:  # a worker that has ended reads no more: do not wait on its pipe at exit
+        for box in spent:  # a worker that has ended reads no more: do not wait on its pipe at exit
             if box is not None:
                 box.cancel_join_thread()
         for q in queues:  # unblock workers waiting to put

@@ -294,22 +294,26 @@ def auto_workers(episodes: int) -> int:
 
 
 def start_early(sources: Sequence[Callable[[], EpisodeSource]], workers: int | None) -> None:
-    """Start the worker processes' fork server now, where ``workers`` (``None``: by
-    :func:`auto_workers`) will read on processes: its imports (~0.35 s) then overlap what the
-    caller does before :func:`ingest_sources`, such as creating the store. Only a head start:
-    the ingest starts it anyway, and nothing else changes."""
+    """Start the worker processes now, where ``workers`` (``None``: by :func:`auto_workers`) will
+    read on processes, so that their start overlaps what the caller does before
+    :func:`ingest_sources`, such as creating the store. Called while this process runs a single
+    thread (the CLI calls it before it imports zarr), it forks them from itself
+    (:func:`~ldp_data.sources._parallel.fork_workers`: nothing is imported again); else it starts
+    their fork server (its imports, ~0.25-0.35 s of CPU, then run beside the caller's). Only a
+    head start: the ingest starts workers anyway, and the store comes out the same."""
     if workers is not None and workers < 2:
         return
+    planned = []
+    for make in sources:
+        with make() as src:
+            planned.append((len(src.episode_keys()), src.random_access))
     if workers is None:
-        n = 0
-        for make in sources:
-            with make() as src:
-                n += len(src.episode_keys())
-        workers = auto_workers(n)
+        workers = auto_workers(sum(n for n, _ in planned))
     if workers >= 2:
-        from ldp_data.sources._parallel import start_fork_server
+        from ldp_data.sources._parallel import fork_workers, plan_tasks, start_fork_server
 
-        start_fork_server(sources)
+        if not fork_workers(sources, min(workers, max(len(plan_tasks(planned, workers)), 1))):
+            start_fork_server(sources)
 
 
 def _read_first(store: Store, sources: Sequence[Callable[[], EpisodeSource]], guessed: dict[str, Any]) -> list[Any]:
