@@ -127,8 +127,9 @@ def register(app: typer.Typer, ingest_app: typer.Typer) -> None:
         )
         args = {"files": [str(f) for f in files], "options": {k: v for k, v in vars(opts).items()}}
         factories = iter_factories([str(f) for f in files], functools.partial(RobomimicSource, options=opts))
-        start_early(factories, workers)  # forks the workers now, before zarr (and its I/O thread) is imported
         from ldp_data.store import Store
+
+        start_early(factories, workers)  # forks the workers now, before the store (and zarr's I/O thread) starts
 
         with Store.open_or_create(store, command="ingest robomimic", image_codec=image_codec,
                                   frames_per_chunk=frames_per_chunk, steps_per_shard=max(256, frames_per_chunk)) as st:

@@ -167,7 +167,8 @@ class Store:
     """Front object over a store directory. Open with :meth:`open`, :meth:`create` or
     :meth:`open_or_create`; use as a context manager to release the writer lock."""
 
-    def __init__(self, root: zarr.Group, path: str, writable: bool, lock: WriterLock | None) -> None:
+    def __init__(self, root: zarr.Group, path: str, writable: bool, lock: WriterLock | None,
+                 new: bool = False) -> None:
         self._root = root
         self.path = path
         self.writable = writable
@@ -192,9 +193,9 @@ class Store:
         self._created: str | None = None  # "path" / "dir" when this process created the store
         self._group: _Group | None = None  # set inside grouped_commits()
         self._unflushed = False  # an appender holds rows that a grouped commit has not written yet
-        if writable:
+        if writable and not new:  # a store this process just made empty has nothing to recover
             self._recover()
-        else:  # a writer killed mid-way through a label / split: show the journalled edit whole
+        elif not writable:  # a writer killed mid-way through a label / split: show the journalled edit whole
             pending = root["meta"].attrs.get("pending_update")
             for col, (ids, vals) in (pending or {}).items():  # type: ignore[union-attr]
                 self.table.set_values(col, np.asarray(ids, dtype=np.int64), list(vals))
@@ -255,7 +256,7 @@ class Store:
             lock.release()
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        st = cls(root, str(p), writable=True, lock=lock)
+        st = cls(root, str(p), writable=True, lock=lock, new=True)
         st._created = "dir" if existed else "path"
         return st
 
@@ -458,21 +459,21 @@ class Store:
         self._arrays.clear()
         self._appenders.clear()
         self._readers.clear()
+        # The chunk (or shard) holding the last committed row may still hold bytes of an undone
+        # write past it; rows up to its end are rewritten with fill when an episode lacks them.
+        self._clean_from = {}
         for name, arr in list(_iter_arrays(data)):
             if name not in self.info.streams:
                 del data[name]
-            elif arr.shape[0] > n_steps:
+                continue
+            if arr.shape[0] > n_steps:
                 resize(arr, (n_steps, *arr.shape[1:]))
+            block = arr.shards[0] if arr.shards else arr.chunks[0]  # a resize keeps them
+            self._clean_from[name] = -(-n_steps // block) * block
         ends = self._root["meta/episode_ends"]
         if ends.shape[0] > self.info.commit.n_episodes:
             resize(ends, (self.info.commit.n_episodes,))
         self.table.truncate()
-        # The chunk (or shard) holding the last committed row may still hold bytes of an undone
-        # write past it; rows up to its end are rewritten with fill when an episode lacks them.
-        self._clean_from = {}
-        for name, arr in _iter_arrays(data):
-            block = arr.shards[0] if arr.shards else arr.chunks[0]
-            self._clean_from[name] = -(-n_steps // block) * block
         self._apply_pending_journal()
 
     # -- reading -------------------------------------------------------------------------
