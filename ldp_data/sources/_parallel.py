@@ -318,7 +318,10 @@ def fork_workers(factories: Sequence[Callable[[], EpisodeSource]], n: int) -> bo
     workers); returns whether it did. They inherit what this process has imported, the workers'
     modules first imported here (the writer needs them too), so no process imports them again:
     a fork server spends ~0.25-0.3 s of CPU on that, ~6 % of an ingest of 6.8k real steps on two
-    cores. Workers forked earlier and not used yet are kept if they are ``n``, else let go."""
+    cores (in the CLI mostly on a core that would idle while the writer imports zarr: there the
+    ingest of 6.8k real steps took 0.96-0.99x the time, of 20k 1.00x). No fork server process
+    and no resource tracker stay beside them. Workers forked earlier and not used yet are kept if
+    they are ``n``, else let go."""
     global _FORKED
     if _FORKED is not None:
         if len(_FORKED.procs) == n and all(p.is_alive() for p in _FORKED.procs):

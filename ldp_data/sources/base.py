@@ -297,7 +297,7 @@ def start_early(sources: Sequence[Callable[[], EpisodeSource]], workers: int | N
     """Start the worker processes now, where ``workers`` (``None``: by :func:`auto_workers`) will
     read on processes, so that their start overlaps what the caller does before
     :func:`ingest_sources`, such as creating the store. Called while this process runs a single
-    thread (the CLI calls it before it imports zarr), it forks them from itself
+    thread (the CLI calls it before it opens the store), it forks them from itself
     (:func:`~ldp_data.sources._parallel.fork_workers`: nothing is imported again); else it starts
     their fork server (its imports, ~0.25-0.35 s of CPU, then run beside the caller's). Only a
     head start: the ingest starts workers anyway, and the store comes out the same."""
