@@ -431,17 +431,30 @@ def children():
     return sorted(out)
 
 if __name__ == "__main__":
-    store, early, workers, *files = sys.argv[1:]
+    store, mode, early, workers, *files = sys.argv[1:]
     factories = iter_factories(files, functools.partial(RobomimicSource, options=RobomimicOptions()))
+    from ldp_data.store import Store  # as the CLI does: the store imported, not yet opened
     start_early(factories, int(early))
     forked = list(_parallel._FORKED.procs) if _parallel._FORKED is not None else []
+    handed = _parallel.forked_tasks()
     at_start = children()
-    from ldp_data.store import Store
-    with Store.create(store, frames_per_chunk=4) as st:
+    with (Store.create(store, frames_per_chunk=4) if mode == "create" else Store.open(store, mode="a")) as st:
         ingest_sources(st, factories, command="ingest robomimic", args={}, workers=int(workers))
     print(json.dumps({"forked": sorted(p.pid for p in forked), "at_start": at_start, "left": children(),
-                      "forked_alive": [p.is_alive() for p in forked]}))
+                      "forked_alive": [p.is_alive() for p in forked], "handed": handed}))
 """
+
+
+def _early_ingest(tmp_path: Path, store: Path, mode: str, early: int, workers: int, files: list[Path]) -> dict:
+    import json
+    import subprocess
+
+    script = tmp_path / "early.py"
+    script.write_text(_EARLY_INGEST)
+    out = subprocess.run([sys.executable, str(script), str(store), mode, str(early), str(workers), *map(str, files)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers are forked from the writer on Linux only")
@@ -449,26 +462,34 @@ if __name__ == "__main__":
 def test_start_early_forks_the_workers_from_a_single_threaded_writer(files: list[Path], serial: tuple,
                                                                      tmp_path: Path, early: int, workers: int) -> None:
     """In a process that runs one thread (the CLI, before it opens the store), ``start_early``
-    forks the worker processes from it: no fork server, no imports again. The ingest hands
-    them their work and gives the serial store, and they are gone once it ends. Forked for
-    another number of workers than the ingest then asks for, they are let go and the ingest
-    starts its own (from the fork server) — the same store."""
-    import json
-    import subprocess
-
-    script = tmp_path / "early.py"
-    script.write_text(_EARLY_INGEST)
-    out = subprocess.run([sys.executable, str(script), str(tmp_path / "s.zarr"), str(early), str(workers),
-                          *map(str, files)], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr[-3000:]
-    got = json.loads(out.stdout.strip().splitlines()[-1])
+    forks the worker processes from it, handed their tasks at once: no fork server, no imports
+    again. The ingest takes what they read and gives the serial store, and they are gone once it
+    ends. Forked for another number of workers than the ingest then asks for, they are let go
+    and the ingest starts its own (from the fork server) — the same store."""
+    got = _early_ingest(tmp_path, tmp_path / "s.zarr", "create", early, workers, files)
     assert len(got["forked"]) == 2 and got["at_start"] == got["forked"]  # this process's only children
+    assert got["handed"] == [[0, [i]] for i in range(5)] + [[1, [i]] for i in range(3)]
     assert got["forked_alive"] == [False, False]
     if workers == early:
         assert got["left"] == []  # no fork server was started beside them
     else:
         assert got["left"]  # the fork server the ingest's own workers came from
     assert _contents(tmp_path / "s.zarr") == serial[1]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers are forked from the writer on Linux only")
+def test_workers_forked_early_append_to_a_store_with_encodings(files: list[Path], tmp_path: Path) -> None:
+    """Appending to a store whose image streams exist: the workers, handed their tasks when
+    forked and no encodings, are sent the store's as soon as the ingest starts, and the store is
+    the one a serial append gives."""
+    for name in ("serial", "early"):
+        _ingest(files[:1], tmp_path / f"{name}.zarr", 0)
+    factories = iter_factories([str(files[1])], functools.partial(RobomimicSource, options=RobomimicOptions()))
+    with Store.open(tmp_path / "serial.zarr", mode="a") as st:
+        ingest_sources(st, factories, command="ingest robomimic", args={}, workers=0)
+    got = _early_ingest(tmp_path, tmp_path / "early.zarr", "append", 2, 2, files[1:])
+    assert len(got["forked"]) == 2 and got["left"] == [] and got["handed"] == [[0, [i]] for i in range(3)]
+    assert _contents(tmp_path / "early.zarr") == _contents(tmp_path / "serial.zarr")
 
 
 _SLOW_WRITER = """

@@ -265,9 +265,11 @@ def _work(factories: bytes, tasks: list[Task], out: Any, stop: Any, gate: _Gate,
 class _Forked:
     """Worker processes forked from the writer before it started any thread (:func:`fork_workers`),
     each waiting for its work: ``(factories, tasks, first encodings, first task?, task spellings,
-    listen?)`` as the first item of its inbox, or ``None`` (not needed: exit)."""
+    listen?)`` as the first item of its inbox, or ``None`` (not needed: exit). ``handed``: what
+    they were given (:meth:`hand`), if anything yet."""
 
     def __init__(self, n: int) -> None:
+        self.handed: tuple[bytes, list[Task], bool] | None = None
         ctx = mp.get_context("fork")
         self.stop = ctx.Event()
         self.queues = [ctx.Queue() for _ in range(n)]  # bounded by the gates
@@ -278,8 +280,18 @@ class _Forked:
         for p in self.procs:
             p.start()
 
+    def hand(self, blob: bytes, tasks: list[Task], heard: dict[str, FrameEncoding], listen: bool) -> None:
+        """Give the workers their work: worker ``w`` tasks ``w, w + n, ...`` of ``tasks``."""
+        from ldp_data.tasks import TASK_SPELLINGS
+
+        n = len(self.procs)
+        for w, box in enumerate(self.inboxes):
+            box.put((blob, tasks[w::n], heard, w == 0, TASK_SPELLINGS, listen))
+        self.handed = (blob, tasks, listen)
+
     def release(self) -> None:
-        """Tell the workers they are not needed, and wait for them to go."""
+        """Tell the workers they are not needed (stop what they were handed), and wait for them to go."""
+        self.stop.set()
         for box in self.inboxes:
             box.put(None)
         for p in self.procs:
@@ -312,7 +324,7 @@ def can_fork_now() -> bool:
             and threading.active_count() == 1)
 
 
-def fork_workers(factories: Sequence[Callable[[], EpisodeSource]], n: int) -> bool:
+def fork_workers(factories: Sequence[Callable[[], EpisodeSource]], n: int, tasks: list[Task] | None = None) -> bool:
     """Fork ``n`` worker processes from this process now, while it is single-threaded
     (:func:`can_fork_now`), for the next ingest to use (:func:`prepared_episodes` with ``n``
     workers); returns whether it did. They inherit what this process has imported, the workers'
@@ -321,10 +333,19 @@ def fork_workers(factories: Sequence[Callable[[], EpisodeSource]], n: int) -> bo
     cores (in the CLI mostly on a core that would idle while the writer imports zarr: there the
     ingest of 6.8k real steps took 0.96-0.99x the time, of 20k 1.00x). No fork server process
     and no resource tracker stay beside them. Workers forked earlier and not used yet are kept if
-    they are ``n``, else let go."""
+    they are ``n`` and were handed nothing, else let go.
+
+    ``tasks``: the ingest's tasks (:func:`plan_tasks`), handed to them at once, with no
+    encodings yet: they read, check and hash their first episodes while the writer opens the
+    store, and compress once it sends the encodings (the first task's episode, from which the
+    writer plans them, comes raw: :func:`~ldp_data.sources.base._first_word`). Without them the
+    workers wait, idle, for :func:`prepared_episodes` (measured: one core idle for the first
+    ~0.2 s of an ingest of 6.8k real steps)."""
     global _FORKED
     if _FORKED is not None:
-        if len(_FORKED.procs) == n and all(p.is_alive() for p in _FORKED.procs):
+        if _FORKED.handed is None and len(_FORKED.procs) == n and all(p.is_alive() for p in _FORKED.procs):
+            if tasks is not None:
+                _FORKED.hand(pickle.dumps(list(factories)), tasks, {}, True)
             return True
         _FORKED.release()
         _FORKED = None
@@ -332,18 +353,29 @@ def fork_workers(factories: Sequence[Callable[[], EpisodeSource]], n: int) -> bo
         return False
     for mod in _worker_modules(factories):
         importlib.import_module(mod)
+    if tasks is not None:
+        blob = pickle.dumps(list(factories))  # before the fork: pickling may import
+        from ldp_data.tasks import TASK_SPELLINGS  # noqa: F401 - imported once, here, for hand()
     if not can_fork_now():  # an import started a thread
         return False
     _FORKED = _Forked(n)
+    if tasks is not None:
+        _FORKED.hand(blob, tasks, {}, True)
     return True
 
 
-def _take_forked(n: int) -> _Forked | None:
-    """The workers :func:`fork_workers` started, for an ingest with ``n`` workers: if they are
-    ``n`` and alive (else they are let go)."""
+def forked_tasks() -> list[Task] | None:
+    """The tasks the workers :func:`fork_workers` started were handed, if any."""
+    return _FORKED.handed[1] if _FORKED is not None and _FORKED.handed is not None else None
+
+
+def _take_forked(n: int, blob: bytes, tasks: list[Task], listen: bool) -> _Forked | None:
+    """The workers :func:`fork_workers` started, for an ingest of ``tasks`` on ``n`` workers: if
+    they are ``n``, alive, and were handed nothing or exactly this work (else they are let go)."""
     global _FORKED
     forked, _FORKED = _FORKED, None
-    if forked is not None and not (len(forked.procs) == n and all(p.is_alive() for p in forked.procs)):
+    if forked is not None and not (len(forked.procs) == n and all(p.is_alive() for p in forked.procs)
+                                   and forked.handed in (None, (blob, tasks, listen))):
         forked.release()
         forked = None
     return forked
@@ -440,11 +472,14 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
                               f"({type(exc).__name__}: {exc}); use --workers 1") from None
         from ldp_data.tasks import TASK_SPELLINGS
 
-        forked = _take_forked(n)
-        if forked is not None:  # forked before the store opened: they wait for their work
+        forked = _take_forked(n, blob, tasks, encodings is not None)
+        if forked is not None:  # forked before the store opened
             stop, queues, gates, procs = forked.stop, forked.queues, forked.gates, forked.procs
-            for w, box in enumerate(forked.inboxes):
-                box.put((blob, tasks[w::n], heard, w == 0, TASK_SPELLINGS, encodings is not None))
+            if forked.handed is None:  # they wait for their work
+                forked.hand(blob, tasks, heard, encodings is not None)
+            elif heard:  # handed their tasks when forked, without encodings: these are the first word
+                for box in forked.inboxes:
+                    box.put(heard)
             inboxes = forked.inboxes if encodings is not None else [None] * n
             spent = forked.inboxes
         else:

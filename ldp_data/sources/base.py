@@ -226,7 +226,7 @@ def ingest_sources(
     Episodes are appended in source order whatever ``workers`` is, so the store is the same.
     ``workers=None``: :func:`auto_workers` of the files' episode count.
     """
-    from ldp_data.sources._parallel import plan_tasks, prepared_episodes
+    from ldp_data.sources._parallel import forked_tasks, plan_tasks, prepared_episodes
 
     if workers is not None and workers < 0:
         raise ConfigError(f"--workers: must be 0 or more, got {workers}")
@@ -247,7 +247,8 @@ def ingest_sources(
     ahead: list[Any] = []
     if workers >= 2:
         tasks = plan_tasks(planned, workers)
-        if len(tasks) > 1 and tasks[0] == (0, [0]) and not store.frame_encodings():
+        # workers forked with these tasks (start_early) are reading the first episode already
+        if len(tasks) > 1 and tasks[0] == (0, [0]) and not store.frame_encodings() and forked_tasks() != tasks:
             ahead = _read_first(store, sources, guessed)
             if ahead:
                 tasks = tasks[1:]  # the workers start with the encodings, and without this episode
@@ -312,7 +313,8 @@ def start_early(sources: Sequence[Callable[[], EpisodeSource]], workers: int | N
     if workers >= 2:
         from ldp_data.sources._parallel import fork_workers, plan_tasks, start_fork_server
 
-        if not fork_workers(sources, min(workers, max(len(plan_tasks(planned, workers)), 1))):
+        tasks = plan_tasks(planned, workers)
+        if not fork_workers(sources, min(workers, max(len(tasks), 1)), tasks):
             start_fork_server(sources)
 
 
@@ -346,7 +348,8 @@ def _read_first(store: Store, sources: Sequence[Callable[[], EpisodeSource]], gu
 
 def _first_word(store: Store, feed: Generator[Any, None, None], guessed: dict[str, Any]) -> tuple[list[Any], BaseException | None]:
     """On a store without image streams, before the files are checked, where :func:`_read_first`
-    did not read the first episode: take the workers' items up to it, work out from it the
+    did not read the first episode (it could not plan from it, or workers forked with their
+    tasks by ``start_early`` were reading it already): take the workers' items up to it, work out from it the
     encodings its streams will have (:meth:`Store.planned_frame_encodings`, nothing written),
     and take one item more, which sends the workers that word (the feed tells them before it waits). The workers then compress while
     this thread checks the files, instead of waiting for the first append after it (measured:
