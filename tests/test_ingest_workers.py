@@ -416,6 +416,20 @@ def test_start_early_in_a_threaded_process_only_starts_the_fork_server(files: li
         start_early(iter_factories([str(tmp_path / "nope.hdf5")], RobomimicSource), None)
 
 
+def test_sources_that_do_not_pickle_are_refused_for_processes(files: list[Path], tmp_path: Path) -> None:
+    """Factories that cannot go to worker processes (a lambda): ``start_early`` forks nothing
+    and raises nothing, and the ingest refuses them with one line that says what to do."""
+    from ldp_data.errors import ConfigError
+    from ldp_data.sources.base import start_early
+
+    factories = [lambda f=f: RobomimicSource(str(f), options=RobomimicOptions()) for f in files]
+    start_early(factories, 2)
+    assert _parallel._FORKED is None
+    with Store.create(tmp_path / "s.zarr") as st, \
+            pytest.raises(ConfigError, match=r"cannot be handed to worker processes .*; use --workers 1"):
+        ingest_sources(st, factories, command="ingest robomimic", args={}, workers=2)
+
+
 _EARLY_INGEST = """
 import functools, json, os, sys, threading
 from ldp_data.sources import _parallel

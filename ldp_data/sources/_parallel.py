@@ -354,7 +354,10 @@ def fork_workers(factories: Sequence[Callable[[], EpisodeSource]], n: int, tasks
     for mod in _worker_modules(factories):
         importlib.import_module(mod)
     if tasks is not None:
-        blob = pickle.dumps(list(factories))  # before the fork: pickling may import
+        try:
+            blob = pickle.dumps(list(factories))  # before the fork: pickling may import
+        except Exception:  # noqa: BLE001 - they cannot go to processes: the ingest says so (_feed)
+            return False
         from ldp_data.tasks import TASK_SPELLINGS  # noqa: F401 - imported once, here, for hand()
     if not can_fork_now():  # an import started a thread
         return False
