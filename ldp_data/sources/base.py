@@ -301,7 +301,9 @@ def start_early(sources: Sequence[Callable[[], EpisodeSource]], workers: int | N
     thread (the CLI calls it before it opens the store), it forks them from itself
     (:func:`~ldp_data.sources._parallel.fork_workers`: nothing is imported again); else it starts
     their fork server (its imports, ~0.25-0.35 s of CPU, then run beside the caller's). Only a
-    head start: the ingest starts workers anyway, and the store comes out the same."""
+    head start: the ingest starts workers anyway, and the store comes out the same. Forked
+    workers that no ingest takes (the store could not be opened) wait, holding what they have
+    read, until the next ``start_early`` lets them go or this process exits."""
     if workers is not None and workers < 2:
         return
     planned = []
