@@ -549,7 +549,8 @@ def test_workers_end_when_the_writer_is_killed(files: list[Path], tmp_path: Path
         time.sleep(0.5)  # the workers fill what they may hold and wait
         helpers = psutil.Process(proc.pid).children(recursive=True)
         # two workers (forked from the writer), or the fork server, two workers and a resource tracker
-        assert len(helpers) == 2 if start == "early" and sys.platform.startswith("linux") else len(helpers) >= 3, helpers
+        forked = start == "early" and sys.platform.startswith("linux")
+        assert (len(helpers) == 2) if forked else (len(helpers) >= 3), helpers
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
         gone, alive = psutil.wait_procs(helpers, timeout=10)

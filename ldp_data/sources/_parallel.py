@@ -247,41 +247,24 @@ def _exit_with_the_writer() -> None:
     threading.Thread(target=watch, name="ldp-ingest-watch", daemon=True).start()
 
 
-def _process_main(factories: bytes, tasks: list[Task], out: Any, stop: Any, gate: _Gate, inbox: Any = None,
-                  first: dict[str, FrameEncoding] | None = None, first_task: bool = False,
-                  spellings: dict[str, str] | None = None) -> None:
-    _exit_with_the_writer()
-    _work(factories, tasks, out, stop, gate, inbox, first, first_task, spellings)
+class _Workers:
+    """``n`` worker processes from ``ctx`` (forked from the writer by :func:`fork_workers`, or
+    from :func:`_context`), each with its queue, gate and inbox. Each waits for its work as the
+    first item of its inbox (:meth:`hand`), or ``None`` (not needed: exit). ``handed``: what
+    they were given, if anything yet."""
 
-
-def _work(factories: bytes, tasks: list[Task], out: Any, stop: Any, gate: _Gate, inbox: Any,
-          first: dict[str, FrameEncoding] | None, first_task: bool, spellings: dict[str, str] | None) -> None:
-    heard = _Heard(inbox, first or {}, stop, first_task) if inbox is not None else None
-    _produce(pickle.loads(factories), tasks, out, stop, heard, gate, spellings)
-    if stop.is_set():  # the writer stopped listening: exit without flushing what it will not read
-        out.cancel_join_thread()
-
-
-class _Forked:
-    """Worker processes forked from the writer before it started any thread (:func:`fork_workers`),
-    each waiting for its work: ``(factories, tasks, first encodings, first task?, task spellings,
-    listen?)`` as the first item of its inbox, or ``None`` (not needed: exit). ``handed``: what
-    they were given (:meth:`hand`), if anything yet."""
-
-    def __init__(self, n: int) -> None:
+    def __init__(self, ctx: Any, n: int) -> None:
         self.handed: tuple[bytes, list[Task], bool] | None = None
-        ctx = mp.get_context("fork")
         self.stop = ctx.Event()
         self.queues = [ctx.Queue() for _ in range(n)]  # bounded by the gates
         self.gates = [_Gate(ctx) for _ in range(n)]
         self.inboxes = [ctx.Queue() for _ in range(n)]
-        self.procs = [ctx.Process(target=_forked_main, args=(self.queues[w], self.stop, self.gates[w], self.inboxes[w]),
+        self.procs = [ctx.Process(target=_worker_main, args=(self.queues[w], self.stop, self.gates[w], self.inboxes[w]),
                                   name=f"ldp-ingest-{w}", daemon=True) for w in range(n)]
-        for p in self.procs:
-            p.start()
 
     def hand(self, blob: bytes, tasks: list[Task], heard: dict[str, FrameEncoding], listen: bool) -> None:
-        """Give the workers their work: worker ``w`` tasks ``w, w + n, ...`` of ``tasks``."""
+        """Give the workers their work: worker ``w`` tasks ``w, w + n, ...`` of ``tasks``, the
+        encodings heard so far, and whether to listen for more on the inbox."""
         from ldp_data.tasks import TASK_SPELLINGS
 
         n = len(self.procs)
@@ -303,16 +286,20 @@ class _Forked:
             box.close()
 
 
-def _forked_main(out: Any, stop: Any, gate: _Gate, inbox: Any) -> None:
+def _worker_main(out: Any, stop: Any, gate: _Gate, inbox: Any) -> None:
+    """A worker process: wait for its work (:meth:`_Workers.hand`), then run it."""
     _exit_with_the_writer()
     job = inbox.get()
     if job is None:
         return
     factories, tasks, first, first_task, spellings, listen = job
-    _work(factories, tasks, out, stop, gate, inbox if listen else None, first, first_task, spellings)
+    heard = _Heard(inbox, first or {}, stop, first_task) if listen else None
+    _produce(pickle.loads(factories), tasks, out, stop, heard, gate, spellings)
+    if stop.is_set():  # the writer stopped listening: exit without flushing what it will not read
+        out.cancel_join_thread()
 
 
-_FORKED: _Forked | None = None
+_FORKED: _Workers | None = None
 
 
 def can_fork_now() -> bool:
@@ -324,61 +311,58 @@ def can_fork_now() -> bool:
             and threading.active_count() == 1)
 
 
-def fork_workers(factories: Sequence[Callable[[], EpisodeSource]], n: int, tasks: list[Task] | None = None) -> bool:
+def fork_workers(factories: Sequence[Callable[[], EpisodeSource]], n: int, tasks: list[Task]) -> bool:
     """Fork ``n`` worker processes from this process now, while it is single-threaded
-    (:func:`can_fork_now`), for the next ingest to use (:func:`prepared_episodes` with ``n``
-    workers); returns whether it did. They inherit what this process has imported, the workers'
-    modules first imported here (the writer needs them too), so no process imports them again:
-    a fork server spends ~0.25-0.3 s of CPU on that, ~6 % of an ingest of 6.8k real steps on two
-    cores (in the CLI mostly on a core that would idle while the writer imports zarr: there the
-    ingest of 6.8k real steps took 0.96-0.99x the time, of 20k 1.00x). No fork server process
-    and no resource tracker stay beside them. Workers forked earlier and not used yet are kept if
-    they are ``n`` and were handed nothing, else let go.
+    (:func:`can_fork_now`), and hand them ``tasks`` (the ingest's, :func:`plan_tasks`) for the
+    next ingest to take (:func:`prepared_episodes` with the same work); returns whether it did.
+    They inherit what this process has imported, the workers' modules first imported here (the
+    writer needs them too), so no process imports them again: a fork server spends ~0.25-0.3 s
+    of CPU on that, ~6 % of an ingest of 6.8k real steps on two cores (in the CLI mostly on a
+    core that would idle while the writer imports zarr: there the ingest of 6.8k real steps took
+    0.96-0.99x the time, of 20k 1.00x). No fork server process and no resource tracker stay
+    beside them. Workers forked earlier and not taken are let go.
 
-    ``tasks``: the ingest's tasks (:func:`plan_tasks`), handed to them at once, with no
-    encodings yet: they read, check and hash their first episodes while the writer opens the
-    store, and compress once it sends the encodings (the first task's episode, from which the
-    writer plans them, comes raw: :func:`~ldp_data.sources.base._first_word`). Without them the
-    workers wait, idle, for :func:`prepared_episodes` (measured: one core idle for the first
-    ~0.2 s of an ingest of 6.8k real steps)."""
+    They get no encodings yet: they read, check and hash their first episodes while the writer
+    opens the store, and compress once it sends the encodings (the first task's episode, from
+    which the writer plans them, comes raw: :func:`~ldp_data.sources.base._first_word`). Handed
+    their tasks only once the ingest starts, they idled: one core for the first ~0.2 s of an
+    ingest of 6.8k real steps."""
     global _FORKED
     if _FORKED is not None:
-        if _FORKED.handed is None and len(_FORKED.procs) == n and all(p.is_alive() for p in _FORKED.procs):
-            if tasks is not None:
-                _FORKED.hand(pickle.dumps(list(factories)), tasks, {}, True)
-            return True
         _FORKED.release()
         _FORKED = None
     if n < 2 or not can_fork_now():
         return False
     for mod in _worker_modules(factories):
         importlib.import_module(mod)
-    if tasks is not None:
-        try:
-            blob = pickle.dumps(list(factories))  # before the fork: pickling may import
-        except Exception:  # noqa: BLE001 - they cannot go to processes: the ingest says so (_feed)
-            return False
-        from ldp_data.tasks import TASK_SPELLINGS  # noqa: F401 - imported once, here, for hand()
+    try:
+        blob = pickle.dumps(list(factories))  # before the fork: pickling may import
+    except Exception:  # noqa: BLE001 - they cannot go to processes: the ingest says so (_feed)
+        return False
+    from ldp_data.tasks import TASK_SPELLINGS  # noqa: F401 - imported once, here, for hand()
+
     if not can_fork_now():  # an import started a thread
         return False
-    _FORKED = _Forked(n)
-    if tasks is not None:
-        _FORKED.hand(blob, tasks, {}, True)
+    forked = _Workers(mp.get_context("fork"), n)
+    for p in forked.procs:
+        p.start()
+    forked.hand(blob, tasks, {}, True)
+    _FORKED = forked
     return True
 
 
 def forked_tasks() -> list[Task] | None:
-    """The tasks the workers :func:`fork_workers` started were handed, if any."""
+    """The tasks the workers :func:`fork_workers` started were handed, if they are there."""
     return _FORKED.handed[1] if _FORKED is not None and _FORKED.handed is not None else None
 
 
-def _take_forked(n: int, blob: bytes, tasks: list[Task], listen: bool) -> _Forked | None:
+def _take_forked(n: int, blob: bytes, tasks: list[Task], listen: bool) -> _Workers | None:
     """The workers :func:`fork_workers` started, for an ingest of ``tasks`` on ``n`` workers: if
-    they are ``n``, alive, and were handed nothing or exactly this work (else they are let go)."""
+    they are ``n``, alive, and were handed exactly this work (else they are let go)."""
     global _FORKED
     forked, _FORKED = _FORKED, None
     if forked is not None and not (len(forked.procs) == n and all(p.is_alive() for p in forked.procs)
-                                   and forked.handed in (None, (blob, tasks, listen))):
+                                   and forked.handed == (blob, tasks, listen)):
         forked.release()
         forked = None
     return forked
@@ -473,28 +457,17 @@ def _feed(factories: Sequence[Callable[[], EpisodeSource]], tasks: list[Task], w
         except Exception as exc:  # noqa: BLE001
             raise ConfigError(f"--workers {workers}: the sources cannot be handed to worker processes "
                               f"({type(exc).__name__}: {exc}); use --workers 1") from None
-        from ldp_data.tasks import TASK_SPELLINGS
-
-        forked = _take_forked(n, blob, tasks, encodings is not None)
-        if forked is not None:  # forked before the store opened
-            stop, queues, gates, procs = forked.stop, forked.queues, forked.gates, forked.procs
-            if forked.handed is None:  # they wait for their work
-                forked.hand(blob, tasks, heard, encodings is not None)
-            elif heard:  # handed their tasks when forked, without encodings: these are the first word
-                for box in forked.inboxes:
-                    box.put(heard)
-            inboxes = forked.inboxes if encodings is not None else [None] * n
-            spent = forked.inboxes
-        else:
-            ctx = _context(factories)
-            stop = ctx.Event()
-            queues = [ctx.Queue() for _ in range(n)]  # bounded by the gates
-            gates = [_Gate(ctx) for _ in range(n)]
-            inboxes = [ctx.Queue() for _ in range(n)] if encodings is not None else [None] * n
-            spent = inboxes
-            procs = [ctx.Process(target=_process_main, args=(blob, tasks[w::n], queues[w], stop, gates[w], inboxes[w],
-                                                             heard, w == 0, TASK_SPELLINGS),
-                                 name=f"ldp-ingest-{w}", daemon=True) for w in range(n)]
+        listen = encodings is not None
+        pool = _take_forked(n, blob, tasks, listen)
+        if pool is None:
+            pool = _Workers(_context(factories), n)
+            pool.hand(blob, tasks, heard, listen)
+        elif heard:  # forked with these tasks and no encodings (start_early): these are the first word
+            for box in pool.inboxes:
+                box.put(heard)
+        stop, queues, gates, procs = pool.stop, pool.queues, pool.gates, pool.procs
+        inboxes = pool.inboxes if listen else [None] * n
+        spent = pool.inboxes
     started = _start([p for p in procs if p.ident is None])
     try:
         yield -1, None, []

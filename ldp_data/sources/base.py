@@ -238,10 +238,7 @@ def ingest_sources(
         return store.frame_encodings() or guessed
 
     if workers is None or workers >= 2:  # processes take a while to start: they start while the files are checked
-        planned = []
-        for make in sources:
-            with make() as src:
-                planned.append((len(src.episode_keys()), src.random_access))
+        planned = _episode_counts(sources)
         if workers is None:
             workers = auto_workers(sum(n for n, _ in planned))
     ahead: list[Any] = []
@@ -294,6 +291,15 @@ def auto_workers(episodes: int) -> int:
     return min(cpus, 4) if cpus >= 2 and episodes >= AUTO_PROCESS_EPISODES else 1
 
 
+def _episode_counts(sources: Sequence[Callable[[], EpisodeSource]]) -> list[tuple[int, bool]]:
+    """Each source's ``(episodes, random_access)``, what :func:`plan_tasks` cuts into tasks."""
+    out = []
+    for make in sources:
+        with make() as src:
+            out.append((len(src.episode_keys()), src.random_access))
+    return out
+
+
 def start_early(sources: Sequence[Callable[[], EpisodeSource]], workers: int | None) -> None:
     """Start the worker processes now, where ``workers`` (``None``: by :func:`auto_workers`) will
     read on processes, so that their start overlaps what the caller does before
@@ -306,10 +312,7 @@ def start_early(sources: Sequence[Callable[[], EpisodeSource]], workers: int | N
     read, until the next ``start_early`` lets them go or this process exits."""
     if workers is not None and workers < 2:
         return
-    planned = []
-    for make in sources:
-        with make() as src:
-            planned.append((len(src.episode_keys()), src.random_access))
+    planned = _episode_counts(sources)
     if workers is None:
         workers = auto_workers(sum(n for n, _ in planned))
     if workers >= 2:
